@@ -1,0 +1,193 @@
+"""The `clearfield` command line: detection and evaluation on video files, test clips."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from app.overlay import draw_overlay
+from app.progress import Progress
+from app.video import InputError, VideoSource, VideoWriter
+from core import FrameResult, Pipeline, PipelineConfig, iou
+from core.flow import FLOW_BACKENDS
+
+__all__ = ["main"]
+
+
+def _config(args: argparse.Namespace) -> PipelineConfig:
+    base = PipelineConfig.paper() if args.preset == "paper" else PipelineConfig()
+    return base if args.flow is None else dataclasses.replace(base, flow=args.flow)
+
+
+def _run(source: VideoSource, config: PipelineConfig, label: str):
+    """Yield (index, frame, result) for every frame, with a progress bar."""
+    pipeline = Pipeline(config)
+    with Progress(label, len(source)) as bar:
+        for index, frame in enumerate(source):
+            yield index, frame, pipeline.step(frame)
+            bar.advance()
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    source = VideoSource(args.input)
+    config = _config(args)
+    masks, ready, last: list[np.ndarray], list[bool], FrameResult | None = [], [], None
+    writer = VideoWriter(args.overlay, source.fps) if args.overlay else None
+    try:
+        for index, frame, result in _run(source, config, "detect"):
+            masks.append(result.mask)
+            ready.append(result.ready)
+            last = result
+            if writer:
+                writer.write(draw_overlay(frame, result, label=f"#{index}"))
+    finally:
+        if writer:
+            writer.close()
+    first = next((i for i, r in enumerate(ready) if r), None)
+    print(f"{len(masks)} frames, flow {config.flow} at x{config.flow_scale:g}; "
+          + (f"trajectory first ready at frame {first}" if first is not None
+             else "no trajectory became ready"))
+    if args.masks:
+        args.masks.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(args.masks, masks=np.stack(masks), ready=np.array(ready),
+                            trajectory=last.trajectory, start=np.array(last.start or (-1, -1)),
+                            end=np.array(last.end or (-1, -1)))
+        print(f"masks: {args.masks}")
+    if writer:
+        print(f"overlay: {args.overlay}")
+    return 0
+
+
+def load_truth(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth `masks` (K, H, W) bool and `frames` (K,) int from an npz, checked."""
+    if not path.is_file():
+        raise InputError(f"{path}: no such truth file")
+    try:
+        with np.load(path) as data:
+            if "masks" not in data or "frames" not in data:
+                raise InputError(f"{path}: truth needs arrays 'masks' and 'frames', "
+                                 f"found {sorted(data.files)}")
+            masks, frames = data["masks"], data["frames"]
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: not a readable .npz file ({exc})") from None
+    if masks.ndim != 3 or frames.ndim != 1 or len(masks) != len(frames):
+        raise InputError(f"{path}: masks must be (K, H, W) and frames (K,), got "
+                         f"{masks.shape} and {frames.shape}")
+    if not np.issubdtype(frames.dtype, np.integer) or len(np.unique(frames)) != len(frames):
+        raise InputError(f"{path}: frames must be distinct integer frame indices")
+    return masks.astype(bool), frames.astype(np.int64)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    source = VideoSource(args.input)
+    masks, frames = load_truth(args.truth)
+    config = _config(args)
+    wanted = {int(f): k for k, f in enumerate(frames)}
+    scores: dict[int, float] = {}
+    count = 0
+    for index, frame, result in _run(source, config, "eval"):
+        count += 1
+        if index not in wanted:
+            continue
+        truth = masks[wanted[index]]
+        if truth.shape != result.mask.shape:
+            raise InputError(f"{args.truth}: masks are {truth.shape[1]}x{truth.shape[0]} but "
+                             f"the frames are {frame.shape[1]}x{frame.shape[0]}")
+        if args.method == "threshold":
+            h, w = truth.shape
+            detected = cv2.resize(result.detections.view(np.uint8), (w, h),
+                                  interpolation=cv2.INTER_NEAREST).view(bool)
+        else:
+            detected = result.mask
+        scores[index] = iou(detected, truth)
+    missing = sorted(set(wanted) - set(scores))
+    if missing:
+        raise InputError(f"{args.truth}: annotates frame {missing[0]} but the input has only "
+                         f"{count} frames")
+    values = np.array(list(scores.values()))
+    summary = {"input": str(args.input), "method": args.method, "flow": config.flow,
+               "flow_scale": config.flow_scale, "preset": args.preset,
+               "mean_iou": float(values.mean()), "median_iou": float(np.median(values)),
+               "per_frame": [{"frame": f, "iou": scores[f]} for f in sorted(scores)]}
+    print(f"{args.method} ({config.flow} x{config.flow_scale:g}, {args.preset}) on {len(values)} "
+          f"annotated frames: mean IoU {summary['mean_iou']:.3f}, "
+          f"median IoU {summary['median_iou']:.3f}")
+    if args.json:
+        print(json.dumps(summary))
+    return 0
+
+
+def cmd_sim_clip(args: argparse.Namespace) -> int:
+    from sim.clips import ClipSpec, make_clip, write_clip
+
+    clip = make_clip(ClipSpec(name=args.scene, frames=args.frames, seed=args.seed,
+                              height=args.height, width=args.width))
+    write_clip(clip, args.out)
+    print(f"{args.scene}: {args.frames} frames of {args.width}x{args.height} in {args.out} "
+          f"(frames/, truth.npz, preview.mp4)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from sim.clips import CLIP_NAMES
+
+    parser = argparse.ArgumentParser(prog="clearfield", description=__doc__)
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    def pipeline_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("input", type=Path, help="a video file, or a folder of images in name order")
+        p.add_argument("--flow", choices=FLOW_BACKENDS, help="optical-flow backend "
+                       "(default: the default config's)")
+        p.add_argument("--preset", choices=("default", "paper"), default="default",
+                       help="parameter set: ClearField's measured defaults or the paper's "
+                       "Sec. IV-A values")
+
+    detect = commands.add_parser("detect", help="detect flowing blood and plan suction paths")
+    pipeline_options(detect)
+    detect.add_argument("--masks", type=Path, help="write masks, ready flags, last trajectory")
+    detect.add_argument("--overlay", type=Path, help="write an .mp4 with region, age and path")
+    detect.set_defaults(func=cmd_detect)
+
+    evaluate = commands.add_parser("eval", help="IoU of the detected region against truth")
+    pipeline_options(evaluate)
+    evaluate.add_argument("--truth", type=Path, required=True,
+                          help="npz with masks (K, H, W) bool and frames (K,) int")
+    evaluate.add_argument("--method", choices=("pipeline", "threshold"), default="pipeline",
+                          help="the full pipeline, or the paper's baseline |flow| > gamma_o")
+    evaluate.add_argument("--json", action="store_true", help="end with one JSON line")
+    evaluate.set_defaults(func=cmd_eval)
+
+    sim = commands.add_parser("sim", help="the simulated surgical field")
+    sim_commands = sim.add_subparsers(dest="sim_command", required=True)
+    clip = sim_commands.add_parser("clip", help="write a procedural bleeding clip with truth")
+    clip.add_argument("scene", choices=CLIP_NAMES)
+    clip.add_argument("--out", type=Path, required=True)
+    clip.add_argument("--frames", type=int, default=61)
+    clip.add_argument("--seed", type=int, default=0)
+    clip.add_argument("--width", type=int, default=640)
+    clip.add_argument("--height", type=int, default=480)
+    clip.set_defaults(func=cmd_sim_clip)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (InputError, ValueError, OSError) as exc:
+        print(f"clearfield: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("clearfield: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

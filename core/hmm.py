@@ -1,0 +1,166 @@
+"""Per-pixel hidden Markov filter of blood detections over time (Sec. III-B).
+
+Each pixel p carries P(p_t = b | z_1:t), the posterior probability that it is blood.
+A frame's flow magnitude gives a binary detection z_t = |O_t(p)| > gamma_o
+(Sec. III-A); the filter predicts with the spreading motion model of eq. (9)
+and updates with the detection likelihoods of eq. (8).
+
+Eq. (10) gives P(k_t | z_1:t), the probability that at least one neighbour is
+blood, as an inclusion-exclusion sum. Under the paper's own assumption that
+pixels are independent, that sum equals 1 - prod_i (1 - P(q_i)) exactly; this
+module uses the closed form (one product per neighbour instead of 2^|A_p|
+terms) and the tests check it against a literal inclusion-exclusion sum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["HMMFilter", "HMMParams", "detect", "neighbour_any", "predict", "update"]
+
+
+@dataclass(frozen=True)
+class HMMParams:
+    """Detection and transition probabilities of the temporal filter, Sec. IV-A defaults."""
+
+    gamma_o: float = 0.45  # detection threshold on |flow|, px/frame at flow resolution, Sec. IV-A
+    p_detect_blood: float = 0.95  # P(z = b | p = b), Sec. IV-A
+    p_detect_clear: float = 0.2  # P(z = b | p = not b), Sec. IV-A
+    p_initial: float = 0.1  # P(p_0 = b), Sec. IV-A
+    p_stay: float = 0.98  # P(p_t+1 = b | p_t = b), eq. (3), Sec. IV-A
+    p_spread: float = 0.85  # P(p_t+1 = b | p_t = not b, k_t = b), eq. (4), Sec. IV-A
+    p_source: float = 0.01  # P(p_t+1 = b | p_t = not b, k_t = not b), eq. (5), Sec. IV-A
+    neighbours: int = 4  # |A_p|: 4 (up, down, left, right, Sec. IV-A) or 8
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.gamma_o) or self.gamma_o < 0:
+            raise ValueError(f"gamma_o must be a finite flow magnitude >= 0, got {self.gamma_o}")
+        for name in ("p_detect_blood", "p_detect_clear", "p_initial", "p_stay", "p_spread",
+                     "p_source"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} is a probability and must lie in [0, 1], got {value}")
+        if self.neighbours not in (4, 8):
+            raise ValueError(f"neighbours must be 4 or 8, got {self.neighbours}")
+
+
+def detect(magnitude: np.ndarray, gamma_o: float) -> np.ndarray:
+    """Binary blood detections z_t from flow magnitude, Sec. III-A.
+
+    Args:
+        magnitude: float (h, w) optical-flow magnitude in px/frame.
+        gamma_o: threshold; strictly greater counts as a detection.
+
+    Returns:
+        bool (h, w), True where z_t = b.
+    """
+    magnitude = np.asarray(magnitude)
+    if magnitude.ndim != 2:
+        raise ValueError(f"flow magnitude must be 2-D (h, w), got shape {magnitude.shape}")
+    # NaN compares False: an undefined flow is no detection.
+    return magnitude > gamma_o
+
+
+def neighbour_any(prob: np.ndarray, neighbours: int = 4) -> np.ndarray:
+    """P(k_t = b): probability that at least one neighbour is blood, eq. (10) in closed form.
+
+    Pixels outside the image are taken as not blood.
+
+    Args:
+        prob: float (h, w) posterior probabilities in [0, 1].
+        neighbours: 4 or 8.
+
+    Returns:
+        float32 (h, w) in [0, 1].
+    """
+    clear = np.pad(1.0 - prob.astype(np.float32, copy=False), 1, constant_values=1.0)
+    h, w = prob.shape
+    offsets = ((0, 1), (2, 1), (1, 0), (1, 2))
+    if neighbours == 8:
+        offsets += ((0, 0), (0, 2), (2, 0), (2, 2))
+    all_clear = np.ones((h, w), np.float32)
+    for dr, dc in offsets:
+        all_clear *= clear[dr:dr + h, dc:dc + w]
+    return 1.0 - all_clear
+
+
+def predict(prob: np.ndarray, params: HMMParams) -> np.ndarray:
+    """Predict step, eq. (9) with pixel independence: P(p_t+1 = b | z_1:t).
+
+    Args:
+        prob: float32 (h, w) posterior P(p_t = b | z_1:t) in [0, 1].
+        params: filter parameters.
+
+    Returns:
+        float32 (h, w) prior for the next frame, in [0, 1].
+    """
+    k = neighbour_any(prob, params.neighbours)
+    from_clear = params.p_spread * k + params.p_source * (1.0 - k)
+    out = params.p_stay * prob + from_clear * (1.0 - prob)
+    return np.clip(out, 0.0, 1.0, out=out).astype(np.float32, copy=False)
+
+
+def update(prior: np.ndarray, z: np.ndarray, params: HMMParams) -> np.ndarray:
+    """Update step, eq. (8): Bayes' rule with the detection likelihoods.
+
+    Args:
+        prior: float32 (h, w) predicted P(p_t = b | z_1:t-1).
+        z: bool (h, w) detections z_t.
+        params: filter parameters.
+
+    Returns:
+        float32 (h, w) posterior P(p_t = b | z_1:t) in [0, 1].
+    """
+    like_blood = np.where(z, params.p_detect_blood, 1.0 - params.p_detect_blood)
+    like_clear = np.where(z, params.p_detect_clear, 1.0 - params.p_detect_clear)
+    num = like_blood * prior
+    den = num + like_clear * (1.0 - prior)
+    # den == 0 only when both likelihoods of this observation vanish for this
+    # prior (a degenerate model, e.g. P(z=b|b) = 1 and a prior of 0 with z = not b):
+    # the observation carries no usable information, so the prior stands.
+    safe = den > 0
+    post = np.where(safe, num / np.where(safe, den, 1.0), prior)
+    return np.clip(post, 0.0, 1.0).astype(np.float32)
+
+
+class HMMFilter:
+    """Stateful twin of `predict` and `update`: one probability map over a stream.
+
+    The state is `prob`, the posterior of the last frame (None before the first).
+    """
+
+    def __init__(self, params: HMMParams = HMMParams()) -> None:
+        self.params = params
+        self.prob: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.prob = None
+
+    def step(self, z: np.ndarray, observed: np.ndarray | None = None) -> np.ndarray:
+        """Fuse one frame of detections; returns the new float32 (h, w) posterior.
+
+        Args:
+            z: bool (h, w) detections.
+            observed: optional bool (h, w); where False the pixel was hidden this frame
+                (an instrument over it) and keeps its last posterior unchanged. Neither
+                a detection nor the spreading model touches it: predicting without
+                observing would let the spread model fill a still instrument's
+                silhouette with blood within a second.
+
+        Before the first frame the posterior is P_0 = P(p_0 = b) everywhere (Algorithm 1,
+        line 1), and every frame, the first included, predicts from the last posterior.
+        Raises ValueError when the detections change shape mid-stream.
+        """
+        z = np.asarray(z, dtype=bool)
+        if z.ndim != 2:
+            raise ValueError(f"detections must be a 2-D (h, w) mask, got shape {z.shape}")
+        if self.prob is None:
+            self.prob = np.full(z.shape, self.params.p_initial, np.float32)
+        elif self.prob.shape != z.shape:
+            raise ValueError(f"detections changed shape from {self.prob.shape} to {z.shape}; "
+                             "call reset() before a stream of another size")
+        post = update(predict(self.prob, self.params), z, self.params)
+        self.prob = post if observed is None else np.where(observed, post, self.prob)
+        return self.prob

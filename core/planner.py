@@ -1,0 +1,159 @@
+"""Suction path planning, Algorithm 2: Dijkstra with an erosion-based clearance reward.
+
+Plain shortest paths hug the edges of the blood region; the clearance reward
+pulls the path to the middle of the stream, where the suction tool removes the
+most blood. Pixels are (row, col) on the planning grid (the probability map's
+resolution).
+
+Departures from the paper's listing, each deliberate:
+- Relaxation compares D(q) with D(u) + ||q - u|| - R(q); the listing omits D(u),
+  which would not be Dijkstra's algorithm at all (a typo).
+- Back-tracking follows K(u); the listing reads K(p), an undefined name (a typo).
+- The returned path starts at s_t itself (the listing stops before it): the
+  tool has to be sent to the start point first.
+- The search runs in scipy's compiled Dijkstra over the region's pixel graph
+  instead of a per-pixel argmin over D, which is O(n^2); same result, and it
+  keeps the planner within a few ms at 160x120.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+__all__ = ["PlannerParams", "clearance_reward", "path_cost", "plan_path", "trajectory_ready"]
+
+Pixel = tuple[int, int]  # (row, col)
+_KERNEL = np.ones((3, 3), np.uint8)
+_OFFSETS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+@dataclass(frozen=True)
+class PlannerParams:
+    """Trajectory generation parameters, Sec. IV-A defaults."""
+
+    gamma_r: int = 4  # maximum number of erosions for the clearance reward, Sec. IV-A
+    r: float = 0.2  # clearance reward per erosion, Sec. IV-A
+    gamma_t: int = 30  # a trajectory is executed once longer than this, Sec. IV-A
+
+    def __post_init__(self) -> None:
+        if self.gamma_r < 0 or self.r < 0 or self.gamma_t < 0:
+            raise ValueError("gamma_r, r and gamma_t must all be >= 0")
+        # The cheapest edge is a unit step onto a pixel with the full reward:
+        # 1 - gamma_r * r. Dijkstra needs it positive (the paper's 1 - 4 * 0.2 = 0.2).
+        if self.gamma_r * self.r >= 1.0:
+            raise ValueError(
+                f"gamma_r * r = {self.gamma_r * self.r:g} must stay below 1, or the edge cost "
+                "||q - u|| - R(q) can reach zero or below and shortest paths are undefined")
+
+
+def clearance_reward(region: np.ndarray, params: PlannerParams = PlannerParams()) -> np.ndarray:
+    """R: r for each of up to gamma_r erosions that a pixel survives (Algorithm 2, lines 1-7).
+
+    Args:
+        region: bool (h, w) blood region.
+
+    Returns:
+        float32 (h, w), values in {0, r, ..., gamma_r * r}, zero outside the region.
+    """
+    eroded = np.asarray(region).astype(np.uint8)
+    reward = np.zeros(eroded.shape, np.float32)
+    for _ in range(params.gamma_r):
+        if not eroded.any():
+            break
+        # Pixels beyond the image count as not blood, so the image border is an edge.
+        eroded = cv2.erode(eroded, _KERNEL, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        reward += params.r * eroded
+    return reward
+
+
+def _check(region: np.ndarray, start: Pixel, end: Pixel) -> None:
+    if region.ndim != 2 or region.dtype != bool:
+        raise ValueError(f"region must be a bool (h, w) mask, got {region.dtype} {region.shape}")
+    for name, (row, col) in (("start", start), ("end", end)):
+        if not (0 <= row < region.shape[0] and 0 <= col < region.shape[1]):
+            raise ValueError(f"{name} pixel {(row, col)} lies outside the {region.shape} grid")
+        if not region[row, col]:
+            raise ValueError(f"{name} pixel {(row, col)} lies outside the blood region")
+
+
+def plan_path(region: np.ndarray, start: Pixel, end: Pixel,
+              params: PlannerParams = PlannerParams()) -> np.ndarray:
+    """T_t: the least-cost 8-connected path from start to end inside the region.
+
+    The cost of stepping from u onto a neighbour q is ||q - u|| - R(q) (1 or sqrt 2,
+    less the clearance reward of q).
+
+    Args:
+        region: bool (h, w) blood region B_t.
+        start: (row, col) start pixel s_t, inside the region.
+        end: (row, col) end pixel e_t, inside the region.
+        params: planner parameters.
+
+    Returns:
+        int64 (N, 2) (row, col) waypoints from start to end, both included; (0, 2)
+        when end cannot be reached from start inside the region.
+
+    Example:
+        >>> band = np.zeros((5, 9), bool); band[1:4, :] = True
+        >>> plan_path(band, (1, 0), (1, 8))[:, 0].tolist()  # drawn to the middle row
+        [1, 2, 2, 2, 2, 2, 2, 2, 1]
+    """
+    region = np.asarray(region)
+    _check(region, start, end)
+    if start == end:
+        return np.array([start], np.int64)
+    reward = clearance_reward(region, params)
+    # Pixel graph on a one-pixel padded grid, in flat indices: node ids in raster
+    # order, -1 off the region. Neighbours are visited in raster order, so the
+    # (n, 8) neighbour table read row by row is already a CSR adjacency.
+    h, w = region.shape
+    stride = w + 2
+    padded = np.zeros((h + 2, stride), bool)
+    padded[1:-1, 1:-1] = region
+    cells = np.flatnonzero(padded)
+    node = np.full(padded.size, -1, np.int32)
+    node[cells] = np.arange(cells.size, dtype=np.int32)
+    step = np.array([dr * stride + dc for dr, dc in _OFFSETS])
+    length = np.array([np.hypot(dr, dc) for dr, dc in _OFFSETS])
+    reward_flat = np.pad(reward.astype(np.float64), 1).ravel()
+    neighbour_cells = cells[:, None] + step[None, :]
+    neighbours = node[neighbour_cells]
+    linked = neighbours >= 0
+    cost = (length[None, :] - reward_flat[neighbour_cells])[linked]
+    indptr = np.zeros(cells.size + 1, np.int32)
+    np.cumsum(linked.sum(axis=1), out=indptr[1:])
+    graph = csr_matrix((cost, neighbours[linked], indptr), shape=(cells.size, cells.size))
+    s = node[(start[0] + 1) * stride + start[1] + 1]
+    e = node[(end[0] + 1) * stride + end[1] + 1]
+    _, parent = dijkstra(graph, directed=True, indices=s, return_predecessors=True)
+    if parent[e] < 0:
+        return np.zeros((0, 2), np.int64)
+    path = [e]
+    while path[-1] != s:
+        path.append(parent[path[-1]])
+    flat = cells[np.array(path[::-1])]
+    return np.stack([flat // stride - 1, flat % stride - 1], axis=1).astype(np.int64)
+
+
+def path_cost(path: np.ndarray, reward: np.ndarray) -> float:
+    """Sum of ||q - u|| - R(q) along a (N, 2) path (0 for a single pixel)."""
+    path = np.asarray(path)
+    steps = np.diff(path, axis=0)
+    if steps.size and np.abs(steps).max() > 1:
+        raise ValueError("path is not 8-connected")
+    return float(np.hypot(steps[:, 0], steps[:, 1]).sum() - reward[path[1:, 0], path[1:, 1]].sum())
+
+
+def trajectory_ready(path: np.ndarray, params: PlannerParams = PlannerParams()) -> bool:
+    """Whether a path is long enough to execute: length(T_t) > gamma_T (Algorithm 1, line 18).
+
+    Length counts moves between waypoints on the planning grid, N - 1 for N waypoints;
+    that is the paper's own count, whose T_t leaves out s_t. At the paper's 160x120
+    working resolution, gamma_T = 30 moves span at least 30 px there, 120 px at 640x480.
+    """
+    return len(path) - 1 > params.gamma_t

@@ -1,0 +1,56 @@
+import numpy as np
+import pytest
+
+from core.age import AgeParams, accumulate, pick_points
+
+
+def test_accumulate_counts_frames_in_region():
+    counts = np.zeros((2, 2), np.int32)
+    region = np.array([[True, False], [True, True]])
+    counts = accumulate(accumulate(counts, region), region & np.eye(2, dtype=bool))
+    assert counts.tolist() == [[2, 0], [1, 2]] and counts.dtype == np.int32
+
+
+def test_points_follow_the_age_gradient_of_a_stream():
+    # A stream 5 px wide that grew from the left: older blood on the left.
+    region = np.zeros((7, 20), bool)
+    region[1:6, :] = True
+    counts = np.zeros((7, 20), np.int32)
+    counts[1:6, :] = np.arange(20, 0, -1)  # col 0 is oldest (20 frames)
+    start, end = pick_points(counts, region)
+    # The eroded stream spans rows 2-4 and cols 0-19 (the image edge does not erode).
+    assert end == (3, 0)  # oldest column, deepest row of the eroded region
+    assert start == (3, 19)  # newest column, middle of the stream
+
+
+def test_eroded_region_keeps_points_off_the_edge():
+    region = np.zeros((9, 9), bool)
+    region[1:8, 1:8] = True
+    counts = region.astype(np.int32)
+    counts[1, 1] = 50  # the oldest pixel sits on the edge
+    start, end = pick_points(counts, region)
+    for r, c in (start, end):
+        assert 2 <= r <= 6 and 2 <= c <= 6
+
+
+def test_thin_region_falls_back_to_the_region_itself():
+    region = np.zeros((5, 9), bool)
+    region[2, 1:8] = True  # one pixel wide: the erosion empties it
+    counts = np.zeros((5, 9), np.int32)
+    counts[2, 1:8] = np.arange(7)
+    assert pick_points(counts, region) == ((2, 1), (2, 7))
+
+
+def test_deterministic_ties_and_empty_region():
+    region = np.ones((6, 6), bool)
+    counts = np.ones((6, 6), np.int32)
+    first = pick_points(counts, region)
+    assert first == pick_points(counts.copy(), region.copy())
+    assert pick_points(counts, np.zeros((6, 6), bool)) is None
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="shape"):
+        pick_points(np.zeros((3, 3), np.int32), np.zeros((3, 4), bool))
+    with pytest.raises(ValueError):
+        AgeParams(erosions=-1)

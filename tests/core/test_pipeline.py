@@ -1,0 +1,131 @@
+import cv2
+import numpy as np
+import pytest
+
+import core
+from core import FrameResult, Pipeline, PipelineConfig, iou
+from core.flow import FLOW_BACKENDS
+
+H, W = 240, 320
+BAND = slice(100, 160)  # rows of a horizontal stream
+
+
+def texture(shape, seed, sigma=2.0):
+    noise = np.random.default_rng(seed).uniform(0, 255, shape).astype(np.float32)
+    return cv2.GaussianBlur(noise, (0, 0), sigma)
+
+
+def growing_stream(frames=30, speed_px=4, front_px_per_frame=10):
+    """A static textured background with a band of texture flowing rightwards whose front
+    advances from the left edge: (frames, masks)."""
+    background = texture((H, W), 0)
+    flowing = texture((H, W + speed_px * frames), 1)
+    out, masks = [], []
+    for t in range(frames):
+        mask = np.zeros((H, W), bool)
+        mask[BAND, : min(W, 20 + front_px_per_frame * t)] = True
+        shifted = flowing[:, speed_px * (frames - t): speed_px * (frames - t) + W]
+        image = np.where(mask, 0.6 * shifted, background)
+        out.append(cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_GRAY2BGR))
+        masks.append(mask)
+    return out, masks
+
+
+@pytest.mark.parametrize("flow", FLOW_BACKENDS)
+def test_every_backend_sees_the_flowing_band(flow):
+    frames, masks = growing_stream()
+    pipeline = Pipeline(PipelineConfig(flow=flow))
+    results = [pipeline.step(f) for f in frames]
+    detected = results[-1].mask
+    # Most of what is detected is the stream, and most of the stream is detected.
+    assert (detected & masks[-1]).sum() > 0.5 * detected.sum()
+    assert (detected & masks[-1]).sum() > 0.5 * masks[-1].sum()
+
+
+def test_flowing_band_is_found_and_a_path_planned_upstream():
+    frames, masks = growing_stream()
+    pipeline = Pipeline(PipelineConfig(flow="dis"))
+    results = [pipeline.step(f) for f in frames]
+    last = results[-1]
+    assert isinstance(last, FrameResult)
+    assert last.probability.shape == (60, 80) and last.probability.dtype == np.float32
+    assert last.mask.shape == (H, W) and last.mask.dtype == bool
+    assert last.age.dtype == np.int32 and last.age.shape == (60, 80)
+    assert iou(last.mask, masks[-1]) > 0.8
+    # The oldest blood is at the left (where the stream came from): the path runs from
+    # the newest, downstream end (right) up to it, along the middle of the band.
+    assert last.ready
+    assert last.start[1] > 250 and last.end[1] < 60
+    assert np.abs(last.trajectory[:, 0] - 130).max() < 25
+    steps = np.abs(np.diff(last.trajectory, axis=0))
+    assert steps.max() <= 4  # 8-connected at 1/4 resolution: at most 4 input pixels a move
+
+
+def test_static_scene_detects_nothing():
+    still = cv2.cvtColor(texture((H, W), 3).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    pipeline = Pipeline()
+    for _ in range(10):
+        result = pipeline.step(still)
+    assert not result.mask.any() and result.start is None and not result.ready
+    assert result.trajectory.shape == (0, 2)
+
+
+def test_first_frame_has_only_the_prior():
+    result = Pipeline().step(np.zeros((H, W, 3), np.uint8))
+    np.testing.assert_allclose(result.probability, PipelineConfig().hmm.p_initial)
+    assert not result.detections.any() and not result.mask.any()
+
+
+def test_ignored_pixels_get_no_detection():
+    frames, _ = growing_stream()
+    ignore = np.zeros((H, W), bool)
+    ignore[BAND.start - 40: BAND.stop + 40] = True  # the band and the flow's smear around it
+    pipeline = Pipeline()
+    results = [pipeline.step(f, ignore=ignore) for f in frames]
+    assert not any(r.detections.any() for r in results)
+    assert not results[-1].mask.any()
+
+
+def test_reset_starts_over():
+    frames, _ = growing_stream(frames=12)
+    pipeline = Pipeline()
+    for f in frames:
+        result = pipeline.step(f)
+    assert result.age.max() > 0
+    pipeline.reset()
+    again = pipeline.step(frames[0])
+    assert again.age.max() == 0 and not again.mask.any()
+
+
+def test_paper_preset_is_the_paper():
+    paper = PipelineConfig.paper()
+    assert paper.flow_scale == 0.25 and paper.hmm.gamma_o == 0.45
+    assert (paper.hmm.p_detect_blood, paper.hmm.p_detect_clear, paper.hmm.p_initial) == \
+        (0.95, 0.2, 0.1)
+    assert (paper.hmm.p_stay, paper.hmm.p_spread, paper.hmm.p_source) == (0.98, 0.85, 0.01)
+    assert paper.hmm.neighbours == 4 and paper.region.gamma_b == 20
+    assert (paper.planner.gamma_r, paper.planner.r, paper.planner.gamma_t) == (4, 0.2, 30)
+
+
+def test_bad_frames_are_refused_with_a_reason():
+    pipeline = Pipeline()
+    with pytest.raises(ValueError, match="uint8"):
+        pipeline.step(np.zeros((H, W, 3), np.float32))
+    with pytest.raises(ValueError, match="uint8"):
+        pipeline.step(np.zeros((H, W), np.uint8))
+    with pytest.raises(ValueError, match="at least 8 px"):
+        pipeline.step(np.zeros((16, 16, 3), np.uint8))
+    pipeline.step(np.zeros((H, W, 3), np.uint8))
+    with pytest.raises(ValueError, match="size changed"):
+        pipeline.step(np.zeros((H + 4, W, 3), np.uint8))
+    with pytest.raises(ValueError, match="ignore"):
+        pipeline.step(np.zeros((H, W, 3), np.uint8), ignore=np.zeros((H, W), np.uint8))
+    with pytest.raises(ValueError, match="flow backend"):
+        PipelineConfig(flow="raft")
+    with pytest.raises(ValueError, match="flow_scale"):
+        PipelineConfig(flow_scale=0.0)
+
+
+def test_public_names():
+    assert core.Pipeline is Pipeline and core.PipelineConfig is PipelineConfig
+    assert core.FrameResult is FrameResult and core.iou is iou
