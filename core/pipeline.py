@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from core.age import AgeParams, accumulate, pick_points
-from core.flow import FLOW_BACKENDS, FlowEstimator, flow_magnitude, make_flow
+from core.flow import FlowEstimator, FlowParams, check_flow_params, flow_magnitude, make_flow
 from core.hmm import HMMFilter, HMMParams, detect
 from core.planner import PlannerParams, plan_path, trajectory_ready
 from core.region import RegionParams, blood_region
@@ -31,6 +31,7 @@ class PipelineConfig:
     the defaults here depart from it only where measured better (see each field)."""
 
     flow: str = "dis"  # flow backend, one of core.flow.FLOW_BACKENDS
+    flow_params: FlowParams | None = None  # that backend's parameters; None: its defaults
     flow_scale: float = 0.25  # working resolution / input resolution, Sec. IV-A: 1/4
     hmm: HMMParams = field(default_factory=HMMParams)
     region: RegionParams = field(default_factory=RegionParams)
@@ -38,8 +39,7 @@ class PipelineConfig:
     planner: PlannerParams = field(default_factory=PlannerParams)
 
     def __post_init__(self) -> None:
-        if self.flow not in FLOW_BACKENDS:
-            raise ValueError(f"unknown flow backend {self.flow!r}; choose one of {FLOW_BACKENDS}")
+        check_flow_params(self.flow, self.flow_params)
         if not 0.0 < self.flow_scale <= 1.0:
             raise ValueError(f"flow_scale must lie in (0, 1], got {self.flow_scale}")
 
@@ -96,7 +96,7 @@ class Pipeline:
 
     def __init__(self, config: PipelineConfig = PipelineConfig()) -> None:
         self.config = config
-        self._flow: FlowEstimator = make_flow(config.flow)
+        self._flow: FlowEstimator = make_flow(config.flow, config.flow_params)
         self._filter = HMMFilter(config.hmm)
         self.reset()
 

@@ -120,7 +120,7 @@ def test_bad_frames_are_refused_with_a_reason():
         pipeline.step(np.zeros((H + 4, W, 3), np.uint8))
     with pytest.raises(ValueError, match="ignore"):
         pipeline.step(np.zeros((H, W, 3), np.uint8), ignore=np.zeros((H, W), np.uint8))
-    with pytest.raises(ValueError, match="flow backend"):
+    with pytest.raises(ValueError, match="Unknown flow backend"):
         PipelineConfig(flow="raft")
     with pytest.raises(ValueError, match="flow_scale"):
         PipelineConfig(flow_scale=0.0)

@@ -6,8 +6,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from core.planner import (PlannerParams, clearance_reward, path_cost, plan_path,
-                          trajectory_ready)
+from core.planner import PlannerParams, clearance_reward, path_cost, plan_path, trajectory_ready
 
 NEIGHBOURS = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)]
 
@@ -96,7 +95,7 @@ def test_dijkstra_matches_brute_force_on_small_grids(region, data):
     if math.isinf(expected):
         assert len(path) == 0
         return
-    assert path_cost(path, reward) == pytest.approx(expected, abs=1e-9)
+    assert path_cost(path, reward) == pytest.approx(expected, abs=1e-6)  # float32 reward
     assert tuple(path[0]) == start and tuple(path[-1]) == end
     assert region[path[:, 0], path[:, 1]].all()
 
