@@ -3,19 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+from app.evaluation import METHODS, score_stream
 from app.overlay import draw_overlay
 from app.progress import Progress
 from app.video import InputError, VideoSource, VideoWriter
-from core import FrameResult, Pipeline, PipelineConfig, iou
+from core import FrameResult, Pipeline, PipelineConfig
 from core.flow import FLOW_BACKENDS
 
 __all__ = ["main"]
@@ -23,7 +22,7 @@ __all__ = ["main"]
 
 def _config(args: argparse.Namespace) -> PipelineConfig:
     base = PipelineConfig.paper() if args.preset == "paper" else PipelineConfig()
-    return base if args.flow is None else dataclasses.replace(base, flow=args.flow)
+    return base if args.flow is None else base.with_flow(args.flow)
 
 
 def _run(source: VideoSource, config: PipelineConfig, label: str):
@@ -38,7 +37,9 @@ def _run(source: VideoSource, config: PipelineConfig, label: str):
 def cmd_detect(args: argparse.Namespace) -> int:
     source = VideoSource(args.input)
     config = _config(args)
-    masks, ready, last: list[np.ndarray], list[bool], FrameResult | None = [], [], None
+    masks: list[np.ndarray] = []
+    ready: list[bool] = []
+    last: FrameResult | None = None
     writer = VideoWriter(args.overlay, source.fps) if args.overlay else None
     try:
         for index, frame, result in _run(source, config, "detect"):
@@ -89,29 +90,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     source = VideoSource(args.input)
     masks, frames = load_truth(args.truth)
     config = _config(args)
-    wanted = {int(f): k for k, f in enumerate(frames)}
-    scores: dict[int, float] = {}
-    count = 0
-    for index, frame, result in _run(source, config, "eval"):
-        count += 1
-        if index not in wanted:
-            continue
-        truth = masks[wanted[index]]
-        if truth.shape != result.mask.shape:
-            raise InputError(f"{args.truth}: masks are {truth.shape[1]}x{truth.shape[0]} but "
-                             f"the frames are {frame.shape[1]}x{frame.shape[0]}")
-        if args.method == "threshold":
-            h, w = truth.shape
-            detected = cv2.resize(result.detections.view(np.uint8), (w, h),
-                                  interpolation=cv2.INTER_NEAREST).view(bool)
-        else:
-            detected = result.mask
-        scores[index] = iou(detected, truth)
-    missing = sorted(set(wanted) - set(scores))
+    truth = {int(f): masks[k] for k, f in enumerate(frames)}
+    with Progress("eval", len(source)) as bar:
+        scores = score_stream(source, truth, config, [args.method],
+                              on_frame=lambda _: bar.advance())[args.method]
+    missing = sorted(set(truth) - set(scores))
     if missing:
         raise InputError(f"{args.truth}: annotates frame {missing[0]} but the input has only "
-                         f"{count} frames")
-    values = np.array(list(scores.values()))
+                         f"{bar.done} frames")
+    values = np.array([scores[f] for f in sorted(scores)])
     summary = {"input": str(args.input), "method": args.method, "flow": config.flow,
                "flow_scale": config.flow_scale, "preset": args.preset,
                "mean_iou": float(values.mean()), "median_iou": float(np.median(values)),
@@ -159,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline_options(evaluate)
     evaluate.add_argument("--truth", type=Path, required=True,
                           help="npz with masks (K, H, W) bool and frames (K,) int")
-    evaluate.add_argument("--method", choices=("pipeline", "threshold"), default="pipeline",
+    evaluate.add_argument("--method", choices=METHODS, default="pipeline",
                           help="the full pipeline, or the paper's baseline |flow| > gamma_o")
     evaluate.add_argument("--json", action="store_true", help="end with one JSON line")
     evaluate.set_defaults(func=cmd_eval)

@@ -330,6 +330,30 @@ def make_flow(name: str, params: FlowParams | None = None) -> FlowEstimator:
     return _BACKENDS[name]() if params is None else _BACKENDS[name](params)
 
 
+def texture_strength(image: np.ndarray, block_px: int = 5) -> np.ndarray:
+    """How well the image constrains optical flow at each pixel: the smaller eigenvalue
+    of the structure tensor over a ``block_px`` window (Shi-Tomasi's measure).
+
+    Where it is small (flat or one-directional texture, or a dark region whose texture
+    drowns in sensor noise) no flow estimate can be trusted, whatever the backend.
+
+    Args:
+        image: grayscale ``uint8`` ``(h, w)`` image.
+        block_px: odd window side in pixels (>= 3).
+
+    Returns:
+        C-contiguous ``float32`` ``(h, w)``, in (intensity / 255)^2 per px^2 units, >= 0.
+    """
+    if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError("image must be a grayscale uint8 (h, w) array, got "
+                         f"{getattr(image, 'dtype', type(image).__name__)} "
+                         f"{getattr(image, 'shape', '')}.")
+    if block_px < 3 or block_px % 2 == 0:
+        raise ValueError(f"block_px must be odd and >= 3, got {block_px}.")
+    strength = cv2.cornerMinEigenVal(image.astype(np.float32) * (1.0 / 255.0), block_px, 3)
+    return np.maximum(strength, 0.0, out=strength)
+
+
 def flow_magnitude(flow: np.ndarray) -> np.ndarray:
     """Euclidean norm of a flow field.
 

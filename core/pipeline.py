@@ -7,6 +7,7 @@ resolution (Sec. IV-A); masks and pixels handed out are in input pixels.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -15,7 +16,15 @@ import cv2
 import numpy as np
 
 from core.age import AgeParams, accumulate, pick_points
-from core.flow import FlowEstimator, FlowParams, check_flow_params, flow_magnitude, make_flow
+from core.flow import (
+    DISParams,
+    FlowEstimator,
+    FlowParams,
+    check_flow_params,
+    flow_magnitude,
+    make_flow,
+    texture_strength,
+)
 from core.hmm import HMMFilter, HMMParams, detect
 from core.planner import PlannerParams, plan_path, trajectory_ready
 from core.region import RegionParams, blood_region
@@ -25,15 +34,40 @@ __all__ = ["FrameResult", "Pipeline", "PipelineConfig"]
 Pixel = tuple[int, int]  # (row, col)
 
 
+def _default_flow_params() -> DISParams:
+    return DISParams(preset="ultrafast", finest_scale=0, patch_size=8, patch_stride=4)
+
+
+def _default_hmm() -> HMMParams:
+    return HMMParams(gamma_o=0.2)
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Everything Algorithm 1 needs. `PipelineConfig.paper()` is the paper's Sec. IV-A setup;
-    the defaults here depart from it only where measured better (see each field)."""
+    """Everything Algorithm 1 needs.
+
+    `PipelineConfig.paper()` is the paper's Sec. IV-A setup. The defaults depart from
+    it in three places, each measured on the procedural clips (sim.clips, seed 5,
+    mean IoU over 4 scenes x 61 frames at 640x480, DIS flow at 1/4 resolution;
+    `python -m bench detect` reports the benchmark seed):
+        paper settings (gamma_o 0.45, DIS preset, no texture gate) ........ 0.04
+        + DIS at the working resolution itself (finest_scale 0, stride 4) . 0.33
+        + gamma_o 0.2 (px/frame at 1/4 resolution) ........................ 0.36
+        + texture gate min_texture 4e-4 ................................... 0.58
+    The working resolution stays the paper's 1/4: at 1/2 the planner alone costs more
+    than the 10 ms a frame that 100 frames/s allows, for no better IoU.
+    """
 
     flow: str = "dis"  # flow backend, one of core.flow.FLOW_BACKENDS
-    flow_params: FlowParams | None = None  # that backend's parameters; None: its defaults
+    # DIS's ultrafast preset stops at 1/4 of the image it is given (finest_scale 2),
+    # so at 160x120 it sees 40x30: too coarse for a stream 5 px wide. None: backend's own.
+    flow_params: FlowParams | None = field(default_factory=_default_flow_params)
     flow_scale: float = 0.25  # working resolution / input resolution, Sec. IV-A: 1/4
-    hmm: HMMParams = field(default_factory=HMMParams)
+    # Beyond the paper: pixels whose texture cannot constrain flow (structure-tensor min
+    # eigenvalue below this, core.flow.texture_strength) count as unobserved this frame;
+    # dark, noisy tissue otherwise reads as motion. 0 = off (the paper).
+    min_texture: float = 4e-4
+    hmm: HMMParams = field(default_factory=_default_hmm)  # gamma_o 0.2, Sec. IV-A: 0.45
     region: RegionParams = field(default_factory=RegionParams)
     age: AgeParams = field(default_factory=AgeParams)
     planner: PlannerParams = field(default_factory=PlannerParams)
@@ -42,14 +76,24 @@ class PipelineConfig:
         check_flow_params(self.flow, self.flow_params)
         if not 0.0 < self.flow_scale <= 1.0:
             raise ValueError(f"flow_scale must lie in (0, 1], got {self.flow_scale}")
+        if not self.min_texture >= 0.0:
+            raise ValueError(f"min_texture must be >= 0, got {self.min_texture}")
+
+    def with_flow(self, flow: str, params: FlowParams | None = None) -> PipelineConfig:
+        """This configuration with another flow backend: `params`, else this one's own
+        parameters if the backend is unchanged, else that backend's defaults."""
+        if params is None and flow == self.flow:
+            params = self.flow_params
+        return dataclasses.replace(self, flow=flow, flow_params=params)
 
     @classmethod
     def paper(cls, flow: str = "dis") -> PipelineConfig:
         """The paper's exact parameters (Sec. IV-A): 1/4 working resolution, gamma_o 0.45,
         the HMM, region and planner defaults. Its CNN flow (Teney & Hebert) is not
         available offline; `flow` picks the backend that stands in for it."""
-        return cls(flow=flow, flow_scale=0.25, hmm=HMMParams(), region=RegionParams(),
-                   age=AgeParams(), planner=PlannerParams())
+        return cls(flow=flow, flow_params=None, flow_scale=0.25, min_texture=0.0,
+                   hmm=HMMParams(), region=RegionParams(), age=AgeParams(),
+                   planner=PlannerParams())
 
 
 @dataclass(frozen=True)
@@ -165,12 +209,15 @@ class Pipeline:
         tic = _lap(timings, "flow", tic)
         z = detect(magnitude, cfg.hmm.gamma_o)
         observed = None
+        if cfg.min_texture > 0:
+            observed = texture_strength(self._frames[-1]) >= cfg.min_texture
         if ignore is not None and ignore.any():
             # A working pixel is hidden if any of the input pixels it covers is.
             hidden = cv2.resize(ignore.astype(np.uint8) * 255, (w, h),
                                 interpolation=cv2.INTER_AREA) > 0
-            z &= ~hidden
-            observed = ~hidden
+            observed = ~hidden if observed is None else observed & ~hidden
+        if observed is not None:
+            z &= observed
         prob = self._filter.step(z, observed)
         tic = _lap(timings, "hmm", tic)
         region = blood_region(prob, cfg.region)

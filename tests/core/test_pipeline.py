@@ -34,7 +34,7 @@ def growing_stream(frames=30, speed_px=4, front_px_per_frame=10):
 @pytest.mark.parametrize("flow", FLOW_BACKENDS)
 def test_every_backend_sees_the_flowing_band(flow):
     frames, masks = growing_stream()
-    pipeline = Pipeline(PipelineConfig(flow=flow))
+    pipeline = Pipeline(PipelineConfig().with_flow(flow))
     results = [pipeline.step(f) for f in frames]
     detected = results[-1].mask
     # Most of what is detected is the stream, and most of the stream is detected.

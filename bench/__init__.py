@@ -1,0 +1,1 @@
+"""ClearField's benchmarks (`make bench`): numbers to read, not tests to pass."""

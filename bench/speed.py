@@ -1,0 +1,120 @@
+"""Speed of the core: per-stage and per-frame times, the planner, memory."""
+
+from __future__ import annotations
+
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from core import Pipeline, PipelineConfig
+from core.flow import FLOW_BACKENDS
+from core.planner import plan_path
+from sim.clips import ClipSpec, make_clip
+
+SIZES = ((120, 160), (240, 320), (480, 640))
+STAGES = ("resize", "flow", "hmm", "region", "age", "plan")
+
+
+def _stats(values_ms: list[float]) -> tuple[float, float]:
+    return float(np.median(values_ms)), float(np.percentile(values_ms, 95))
+
+
+def pipeline_times(frames: np.ndarray, config: PipelineConfig, repeats: int = 3) -> dict:
+    """Per-stage and whole-step times (ms) over `repeats` passes of a clip, the first
+    pass a warm-up that is not counted."""
+    pipeline = Pipeline(config)
+    stages: dict[str, list[float]] = {s: [] for s in STAGES}
+    steps: list[float] = []
+    for rep in range(repeats + 1):
+        pipeline.reset()
+        for frame in frames:
+            tic = time.perf_counter()
+            result = pipeline.step(frame)
+            toc = time.perf_counter()
+            if rep:
+                steps.append((toc - tic) * 1e3)
+                for s in STAGES:
+                    if s in result.timings_ms:
+                        stages[s].append(result.timings_ms[s])
+    row = {"step": _stats(steps)}
+    row.update({s: _stats(v) for s, v in stages.items() if v})
+    return row
+
+
+def planner_times(repeats: int = 30) -> dict:
+    out = {}
+    h, w = 120, 160
+    half = np.zeros((h, w), bool)
+    half[30:90, :] = True
+    rr, cc = np.mgrid[:h, :w]
+    snake = (np.abs(rr - (60 + 35 * np.sin(cc / 18.0))) < 14)
+    for name, region, start, end in (
+            ("band 60x160 (50 % of 160x120)", half, (60, 159), (60, 0)),
+            ("winding stream 160x120", snake, tuple(np.argwhere(snake)[0]),
+             tuple(np.argwhere(snake)[-1])),
+            ("whole 160x120 frame, corner to corner", np.ones((h, w), bool), (119, 159), (0, 0))):
+        times = []
+        for _ in range(repeats):
+            tic = time.perf_counter()
+            plan_path(region, start, end)
+            times.append((time.perf_counter() - tic) * 1e3)
+        out[name] = {"pixels": int(region.sum()), "ms": _stats(times)}
+    return out
+
+
+_MEMORY_PROBE = """
+import resource, numpy as np
+from core import Pipeline
+from sim.clips import ClipSpec, make_clip
+frames = make_clip(ClipSpec("channel", frames=61)).frames
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+pipeline = Pipeline()
+for _ in range(5):
+    for f in frames:
+        pipeline.step(f)
+print(before)
+"""
+
+
+def peak_rss_mb() -> tuple[float, float]:
+    """Peak RSS (MB) of a fresh process streaming 305 frames of 640x480 through the default
+    pipeline, and the part of it that was there before the pipeline started (the
+    process, its imports and the 61-frame clip held in memory: 56 MB of frames)."""
+    done = subprocess.run([sys.executable, "-c", _MEMORY_PROBE], check=True,
+                          capture_output=True, text=True)
+    before_kb = float(done.stdout.split()[-1])
+    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return peak_kb / 1024, before_kb / 1024
+
+
+def run() -> dict:
+    default = PipelineConfig()
+    print(f"== Pipeline.step, ms per frame (median / p95), default config "
+          f"(flow_scale {default.flow_scale:g}, gamma_o {default.hmm.gamma_o:g}), "
+          "61-frame 'channel' clip x3")
+    results: dict = {"pipeline": {}, "planner": {}, "memory": {}}
+    header = f"{'input':>8} {'flow':>9} " + " ".join(f"{s:>12}" for s in ("step",) + STAGES) \
+        + f" {'frames/s':>9}"
+    print(header)
+    for h, w in SIZES:
+        frames = make_clip(ClipSpec("channel", height=h, width=w)).frames
+        for flow in FLOW_BACKENDS:
+            config = default.with_flow(flow)
+            row = pipeline_times(frames, config)
+            results["pipeline"][f"{w}x{h}/{flow}"] = row
+            cells = " ".join(f"{row[s][0]:5.2f}/{row[s][1]:5.2f}" if s in row else f"{'-':>12}"
+                             for s in ("step",) + STAGES)
+            print(f"{w}x{h:<4} {flow:>9} {cells} {1e3 / row['step'][0]:9.0f}")
+    print("\n== planner alone (Algorithm 2), ms (median / p95)")
+    for name, row in planner_times().items():
+        results["planner"][name] = row
+        print(f"{name:>40}: {row['pixels']:6d} px  {row['ms'][0]:6.2f} / {row['ms'][1]:6.2f}")
+    peak, base = peak_rss_mb()
+    results["memory"] = {"peak_rss_mb": peak, "before_pipeline_mb": base}
+    print(f"\n== memory: peak RSS {peak:.0f} MB streaming 305 frames of 640x480 through the "
+          f"default pipeline ({base:.0f} MB of it before the pipeline started: "
+          "interpreter, imports, the clip in memory)")
+    return results
