@@ -277,3 +277,21 @@ def test_flow_magnitude_known_value() -> None:
 def test_flow_magnitude_rejects_bad_shape(bad: np.ndarray) -> None:
     with pytest.raises(ValueError):
         flow_magnitude(bad)
+
+
+def test_texture_strength_separates_flat_from_textured():
+    from core.flow import texture_strength
+
+    flat = np.full((40, 40), 128, np.uint8)
+    assert texture_strength(flat).max() == pytest.approx(0.0, abs=1e-9)
+    rng = np.random.default_rng(0)
+    textured = rng.integers(0, 256, (40, 40), dtype=np.uint8)
+    strength = texture_strength(textured)
+    assert strength.dtype == np.float32 and strength.shape == (40, 40)
+    assert np.median(strength) > 1e-3
+    stripes = np.tile((np.arange(40) % 4 < 2).astype(np.uint8) * 255, (40, 1))
+    assert np.median(texture_strength(stripes)) < 1e-6  # one direction: aperture problem
+    with pytest.raises(ValueError, match="grayscale uint8"):
+        texture_strength(np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(ValueError, match="odd"):
+        texture_strength(flat, block_px=4)

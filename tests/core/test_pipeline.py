@@ -129,3 +129,24 @@ def test_bad_frames_are_refused_with_a_reason():
 def test_public_names():
     assert core.Pipeline is Pipeline and core.PipelineConfig is PipelineConfig
     assert core.FrameResult is FrameResult and core.iou is iou
+
+
+def test_with_flow_keeps_or_resets_backend_parameters():
+    default = PipelineConfig()
+    assert default.with_flow("dis") == default
+    lk = default.with_flow("lk")
+    assert lk.flow == "lk" and lk.flow_params is None and lk.hmm == default.hmm
+    assert PipelineConfig.paper().with_flow("farneback").flow == "farneback"
+    with pytest.raises(ValueError, match="takes"):
+        PipelineConfig(flow="lk", flow_params=default.flow_params)
+
+
+def test_texture_gate_leaves_flat_regions_unobserved():
+    # A flat grey field whose brightness flickers: without texture nothing constrains
+    # the flow, so nothing may be detected there, whatever the flow backend says.
+    frames = [np.full((H, W, 3), 120 + 10 * (t % 2), np.uint8) for t in range(8)]
+    pipeline = Pipeline()
+    for f in frames:
+        result = pipeline.step(f)
+    assert not result.detections.any()
+    np.testing.assert_allclose(result.probability, PipelineConfig().hmm.p_initial)
