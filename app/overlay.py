@@ -51,8 +51,9 @@ def draw_overlay(frame: np.ndarray, result: FrameResult, *, age: bool = True,
     status = "READY" if result.ready else ("tracking" if result.mask.any() else "searching")
     text = f"{label}  {status}  path {len(result.trajectory)} waypoints".strip()
     scale = max(0.4, min(h, w) / 800)
-    cv2.putText(out, text, (8, int(24 * scale / 0.6)), cv2.FONT_HERSHEY_SIMPLEX, scale,
-                (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(out, text, (8, int(24 * scale / 0.6)), cv2.FONT_HERSHEY_SIMPLEX, scale,
-                (255, 255, 255), 1, cv2.LINE_AA)
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    band = out[: th + base + 12, : tw + 16]
+    band[:] = (0.35 * band).astype(np.uint8)  # a dark band keeps the text legible
+    cv2.putText(out, text, (8, th + 6), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1,
+                cv2.LINE_AA)
     return out

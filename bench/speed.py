@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
-import resource
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
 from core import Pipeline, PipelineConfig
 from core.flow import FLOW_BACKENDS
 from core.planner import plan_path
-from sim.clips import ClipSpec, make_clip
+from sim.clips import ClipSpec, make_clip, write_clip
 
 SIZES = ((120, 160), (240, 320), (480, 640))
 STAGES = ("resize", "flow", "hmm", "region", "age", "plan")
@@ -66,28 +67,35 @@ def planner_times(repeats: int = 30) -> dict:
 
 
 _MEMORY_PROBE = """
-import resource, numpy as np
+import sys
+from app.video import VideoSource
 from core import Pipeline
-from sim.clips import ClipSpec, make_clip
-frames = make_clip(ClipSpec("channel", frames=61)).frames
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+def status(key):
+    with open("/proc/self/status") as f:
+        return next(line.split()[1] for line in f if line.startswith(key))
+
+source = VideoSource(sys.argv[1])
 pipeline = Pipeline()
+print(status("VmRSS:"))
 for _ in range(5):
-    for f in frames:
-        pipeline.step(f)
-print(before)
+    for frame in source:
+        pipeline.step(frame)
+print(status("VmRSS:"), status("VmHWM:"))
 """
 
 
-def peak_rss_mb() -> tuple[float, float]:
-    """Peak RSS (MB) of a fresh process streaming 305 frames of 640x480 through the default
-    pipeline, and the part of it that was there before the pipeline started (the
-    process, its imports and the 61-frame clip held in memory: 56 MB of frames)."""
-    done = subprocess.run([sys.executable, "-c", _MEMORY_PROBE], check=True,
-                          capture_output=True, text=True)
-    before_kb = float(done.stdout.split()[-1])
-    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return peak_kb / 1024, before_kb / 1024
+def peak_rss_mb() -> tuple[float, float, float]:
+    """Peak RSS (MB) of a fresh process streaming 305 frames of 640x480 from PNG files
+    through the default pipeline (VmHWM), its RSS before the first frame (interpreter and
+    imports) and after the last, so that the pipeline's own share shows."""
+    with tempfile.TemporaryDirectory() as folder:
+        write_clip(make_clip(ClipSpec("channel", frames=61)), Path(folder) / "clip")
+        done = subprocess.run([sys.executable, "-c", _MEMORY_PROBE,
+                               str(Path(folder) / "clip" / "frames")],
+                              check=True, capture_output=True, text=True)
+    before_kb, after_kb, peak_kb = (float(v) for v in done.stdout.split()[-3:])
+    return peak_kb / 1024, before_kb / 1024, after_kb / 1024
 
 
 def run() -> dict:
@@ -112,9 +120,9 @@ def run() -> dict:
     for name, row in planner_times().items():
         results["planner"][name] = row
         print(f"{name:>40}: {row['pixels']:6d} px  {row['ms'][0]:6.2f} / {row['ms'][1]:6.2f}")
-    peak, base = peak_rss_mb()
-    results["memory"] = {"peak_rss_mb": peak, "before_pipeline_mb": base}
-    print(f"\n== memory: peak RSS {peak:.0f} MB streaming 305 frames of 640x480 through the "
-          f"default pipeline ({base:.0f} MB of it before the pipeline started: "
-          "interpreter, imports, the clip in memory)")
+    peak, base, after = peak_rss_mb()
+    results["memory"] = {"peak_rss_mb": peak, "rss_before_mb": base, "rss_after_mb": after}
+    print(f"\n== memory: peak RSS {peak:.0f} MB streaming 305 frames of 640x480 from PNG files "
+          f"through the default pipeline; RSS {base:.0f} MB before the first frame "
+          f"(interpreter and imports), {after:.0f} MB after the last")
     return results

@@ -29,6 +29,7 @@ __all__ = ["PlannerParams", "clearance_reward", "path_cost", "plan_path", "traje
 
 Pixel = tuple[int, int]  # (row, col)
 _KERNEL = np.ones((3, 3), np.uint8)
+_UNAFFORDABLE = 1e12  # cost of an edge off the region: more than any path inside it
 _OFFSETS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
@@ -108,36 +109,34 @@ def plan_path(region: np.ndarray, start: Pixel, end: Pixel,
     if start == end:
         return np.array([start], np.int64)
     reward = clearance_reward(region, params)
-    # Pixel graph on a one-pixel padded grid, in flat indices: node ids in raster
-    # order, -1 off the region. Neighbours are visited in raster order, so the
-    # (n, 8) neighbour table read row by row is already a CSR adjacency.
+    # The region's pixel graph: node ids in raster order on a grid padded by one pixel,
+    # each pixel's 8 neighbours read from shifted views of it. Off the region lies node
+    # n, a dead end behind an unaffordable edge, so that every node has exactly 8 edges
+    # and the (n, 8) neighbour table, row by row, already is the CSR adjacency.
     h, w = region.shape
-    stride = w + 2
-    padded = np.zeros((h + 2, stride), bool)
-    padded[1:-1, 1:-1] = region
-    cells = np.flatnonzero(padded)
-    node = np.full(padded.size, -1, np.int32)
-    node[cells] = np.arange(cells.size, dtype=np.int32)
-    step = np.array([dr * stride + dc for dr, dc in _OFFSETS])
-    length = np.array([np.hypot(dr, dc) for dr, dc in _OFFSETS])
-    reward_flat = np.pad(reward.astype(np.float64), 1).ravel()
-    neighbour_cells = cells[:, None] + step[None, :]
-    neighbours = node[neighbour_cells]
-    linked = neighbours >= 0
-    cost = (length[None, :] - reward_flat[neighbour_cells])[linked]
-    indptr = np.zeros(cells.size + 1, np.int32)
-    np.cumsum(linked.sum(axis=1), out=indptr[1:])
-    graph = csr_matrix((cost, neighbours[linked], indptr), shape=(cells.size, cells.size))
-    s = node[(start[0] + 1) * stride + start[1] + 1]
-    e = node[(end[0] + 1) * stride + end[1] + 1]
+    n = int(np.count_nonzero(region))
+    node = np.full((h + 2, w + 2), n, np.int32)
+    node[1:-1, 1:-1][region] = np.arange(n, dtype=np.int32)
+    padded_reward = np.pad(reward.astype(np.float64), 1)
+    neighbours = np.empty((n, 8), np.int32)
+    cost = np.empty((n, 8), np.float64)
+    for k, (dr, dc) in enumerate(_OFFSETS):
+        rows, cols = slice(1 + dr, 1 + dr + h), slice(1 + dc, 1 + dc + w)
+        neighbours[:, k] = node[rows, cols][region]
+        cost[:, k] = np.hypot(dr, dc) - padded_reward[rows, cols][region]
+    cost[neighbours == n] = _UNAFFORDABLE
+    indptr = np.append(np.arange(0, 8 * n + 1, 8), 8 * n)  # node n: no edges out
+    graph = csr_matrix((cost.ravel(), neighbours.ravel(), indptr),
+                       shape=(n + 1, n + 1))
+    s, e = node[start[0] + 1, start[1] + 1], node[end[0] + 1, end[1] + 1]
     _, parent = dijkstra(graph, directed=True, indices=s, return_predecessors=True)
-    if parent[e] < 0:
+    if parent[e] < 0 or parent[e] == n:
         return np.zeros((0, 2), np.int64)
     path = [e]
     while path[-1] != s:
         path.append(parent[path[-1]])
-    flat = cells[np.array(path[::-1])]
-    return np.stack([flat // stride - 1, flat % stride - 1], axis=1).astype(np.int64)
+    pixels = np.argwhere(region)  # raster order: row k is node k
+    return pixels[np.array(path[::-1])].astype(np.int64)
 
 
 def path_cost(path: np.ndarray, reward: np.ndarray) -> float:
