@@ -1,5 +1,8 @@
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from core.age import AgeParams, accumulate, pick_points
 
@@ -54,3 +57,15 @@ def test_bad_input():
         pick_points(np.zeros((3, 3), np.int32), np.zeros((3, 4), bool))
     with pytest.raises(ValueError):
         AgeParams(erosions=-1)
+
+
+@settings(max_examples=100, deadline=None)
+@given(arrays(bool, (8, 9)), arrays(np.int32, (8, 9), elements=st.integers(0, 50)))
+def test_points_lie_in_the_region_and_end_is_no_younger_than_start(region, counts):
+    points = pick_points(counts * region, region)
+    if not region.any():
+        assert points is None
+        return
+    (sr, sc), (er, ec) = points
+    assert region[sr, sc] and region[er, ec]
+    assert counts[er, ec] * region[er, ec] >= counts[sr, sc] * region[sr, sc]

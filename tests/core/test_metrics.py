@@ -1,5 +1,7 @@
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis.extra.numpy import arrays
 
 from core.metrics import iou
 
@@ -25,3 +27,10 @@ def test_bad_input():
         iou(np.zeros((2, 2), bool), np.zeros((2, 3), bool))
     with pytest.raises(ValueError, match="bool"):
         iou(np.zeros((2, 2)), np.zeros((2, 2), bool))
+
+
+@given(arrays(bool, (5, 6)), arrays(bool, (5, 6)))
+def test_iou_is_symmetric_bounded_and_one_only_for_equal_masks(a, b):
+    value = iou(a, b)
+    assert 0.0 <= value <= 1.0 and value == iou(b, a)
+    assert (value == 1.0) == bool(np.array_equal(a, b))
