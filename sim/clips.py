@@ -18,19 +18,26 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy import fft, ndimage, special
+from scipy import ndimage
 from scipy.interpolate import CubicSpline
+
+from sim.appearance import (
+    GAUSS_LUT,
+    advect_texture,
+    band_noise,
+    blood_colour,
+    exposure_gains,
+    pixel_grid,
+    rasterise_tools,
+    specular_spots,
+    stain_thickness,
+    tissue_colour,
+)
 
 CLIP_NAMES: tuple[str, ...] = ("channel", "pool", "branching", "dim-clamp")
 
 _EPS = 0.02  # blood thickness above which a pixel counts as blood
-_ABSORB_BGR = np.array([3.4, 3.8, 0.9], np.float32)  # Beer-Lambert absorption per unit thickness
-_SCATTER_BGR = np.array([0.02, 0.02, 0.17], np.float32)  # light scattered back by thick blood
-_TISSUE_BGR = np.array([0.40, 0.44, 0.80], np.float32)  # mean mucosa colour, 0..1
 _GROW_FRAMES = 10.0  # frames for freshly arrived blood to reach full thickness
-_CYCLE_FRAMES = 24  # restart period of each of the two cross-faded advected texture layers
-# Inverse normal CDF table: fast, seeded standard-normal samples from 16-bit uniform integers.
-_GAUSS_LUT = special.ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -81,22 +88,6 @@ class _Scene:
     noise_sigma: float = 2.5  # sensor noise, grey levels
 
 
-def _noise(rng: np.random.Generator, shape, sigmas_px, weights=None) -> np.ndarray:
-    """Periodic band-limited noise: white noise low-passed at each sigma, weighted sum.
-
-    Returns:
-        (H, W) float32, zero mean, unit std, periodic (tiles seamlessly with BORDER_WRAP).
-    """
-    weights = np.ones(len(sigmas_px)) if weights is None else weights
-    spec = fft.rfft2(rng.standard_normal(shape, dtype=np.float32))
-    f2 = (np.fft.fftfreq(shape[0]) ** 2)[:, None] + (np.fft.rfftfreq(shape[1]) ** 2)[None, :]
-    filt = np.zeros(f2.shape)
-    for sigma, wt in zip(sigmas_px, weights, strict=True):
-        g = np.exp(-2 * np.pi**2 * max(sigma, 0.3) ** 2 * f2)
-        filt += wt * g / np.sqrt(np.mean(g**2))
-    out = fft.irfft2(spec * filt.astype(np.float32), s=shape)
-    return ((out - out.mean()) / (out.std() + 1e-9)).astype(np.float32)
-
 
 def _path(ctrl_frac, shape, rng: np.random.Generator, jitter=0.025) -> np.ndarray:
     """Dense smooth centreline through control points (fractions of H, W); the first is exact.
@@ -109,9 +100,6 @@ def _path(ctrl_frac, shape, rng: np.random.Generator, jitter=0.025) -> np.ndarra
     knots = np.r_[0.0, np.cumsum(np.hypot(*np.diff(ctrl, axis=0).T))]
     return CubicSpline(knots, ctrl)(np.linspace(0.0, knots[-1], int(knots[-1] * 2) + 2))
 
-
-def _grid(shape) -> tuple[np.ndarray, np.ndarray]:
-    return np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float32)
 
 
 def _rough(rng: np.random.Generator, n=128, sigma=3.0) -> np.ndarray:
@@ -143,7 +131,7 @@ def _stream(shape, pts, t0, front_px_per_frame, half_w_px, v_px_per_frame, rng) 
     seeds[at], s_img[at], tan_img[at] = False, s_pts[ok], tan[ok]
     dist, (ir, ic) = ndimage.distance_transform_edt(seeds, return_indices=True)
     s, tangent = s_img[ir, ic], tan_img[ir, ic]
-    rr, cc = _grid(shape)
+    rr, cc = pixel_grid(shape)
     side = (rr - ir) * tangent[..., 1] - (cc - ic) * tangent[..., 0] > 0
     knots = np.linspace(0.0, s_pts[-1], 128)
     bank = np.where(side, np.interp(s, knots, _rough(rng)), np.interp(s, knots, _rough(rng)))
@@ -166,7 +154,7 @@ def _pool(shape, centre, axes_px, t_fill, front_px_per_frame, fill_frames, swirl
     Returns:
         Same dict as `_stream`; "q" is the normalised elliptical radius.
     """
-    rr, cc = _grid(shape)
+    rr, cc = pixel_grid(shape)
     dr, dc = rr - centre[0], cc - centre[1]
     angle = np.arctan2(dr, dc)  # rim roughness depends on angle only: star-shaped, no islands
     rim = np.interp(angle, np.linspace(-np.pi, np.pi, 129), np.r_[(r := _rough(rng)), r[0]])
@@ -242,136 +230,6 @@ _SCENES = {"channel": _scene_channel, "pool": _scene_pool, "branching": _scene_b
            "dim-clamp": _scene_dim_clamp}
 
 
-def _vessels(rng, shape, s) -> np.ndarray:
-    """Darker branching vessels drawn as random-walk polylines; (H, W) float32 in 0..1."""
-    img = np.zeros(shape, np.float32)
-    stack = [(rng.uniform(0, 1, 2) * shape, rng.uniform(0, 2 * np.pi), 4 * s, 0) for _ in range(4)]
-    while stack:
-        pos, ang, width, gen = stack.pop()
-        pts = [pos.copy()]
-        for _ in range(int(rng.integers(25, 60))):
-            ang += rng.normal(0, 0.2)
-            pos = pos + 6.0 * s * np.array([np.sin(ang), np.cos(ang)])
-            pts.append(pos)
-            if gen < 2 and rng.random() < 0.06:
-                stack.append((pos.copy(), ang + rng.choice([-1, 1]) * rng.uniform(0.5, 1.1),
-                              width * 0.6, gen + 1))
-        xy = np.round(np.array(pts)[:, ::-1] * 16).astype(np.int32)
-        cv2.polylines(img, [xy], False, 1.0, max(1, round(width)), cv2.LINE_AA, shift=4)
-    return cv2.GaussianBlur(img, (0, 0), 1.0 * s + 0.3)
-
-
-def _tissue(rng, tex, shape, s) -> np.ndarray:
-    """Static mucosa colour, (H, W, 3) float32 BGR in 0..1."""
-    light = _noise(tex, shape, [70 * s, 22 * s, 6 * s, 2 * s], [1.0, 0.6, 0.3, 0.15])
-    tint = _noise(tex, shape, [90 * s])[..., None]
-    col = _TISSUE_BGR * (1.0 + 0.11 * light[..., None]) + tint * np.float32([-0.025, 0.02, 0.01])
-    return col * (1.0 - _vessels(rng, shape, s)[..., None] * np.float32([0.30, 0.45, 0.28]))
-
-
-def _speculars(rng, shape, s, n=18) -> np.ndarray:
-    """Static specular spots of wet tissue (irregular saturating cores with a soft halo), mostly
-    near the light axis; (H, W) float32."""
-    core = np.zeros(shape, np.float32)
-    for _ in range(n):
-        rc = np.clip(0.5 + rng.normal(0.0, 0.22, 2), 0.03, 0.97) * shape
-        size = rng.uniform(0.7, 2.5)
-        for _ in range(int(rng.integers(1, 5))):
-            cen = rc + rng.normal(0.0, 2.0 * size * s, 2)
-            ax = rng.uniform([1.5, 0.7], [4.0, 1.6]) * size * s + 0.5
-            box = ((cen[1], cen[0]), (2 * ax[0], 2 * ax[1]), rng.uniform(0, 180))
-            cv2.ellipse(core, box, rng.uniform(0.8, 1.8), -1, cv2.LINE_AA)
-    core = cv2.GaussianBlur(core, (0, 0), 0.7 * s + 0.3)
-    return core + 0.35 * cv2.GaussianBlur(core, (0, 0), 5.0 * s)
-
-
-def _stains(rng, tex, shape, s, inside, outside, n_in=3, n_out=6) -> np.ndarray:
-    """Static dried-blood stains, n_in centred in `inside`, n_out clear of `outside`'s complement.
-
-    Returns:
-        (H, W) float32 stain thickness (same colour model as fresh blood).
-    """
-    h = np.zeros(shape, np.float32)
-    rough = _noise(tex, shape, [6 * s, 2 * s], [1.0, 0.5])
-    far = ndimage.distance_transform_edt(outside)
-    for k in range(n_in + n_out):
-        r_px = rng.uniform(12, 30) * s
-        cand = np.flatnonzero(inside if k < n_in else far > 1.3 * r_px + 4)
-        if cand.size == 0:
-            continue
-        cr, cc = np.unravel_index(cand[int(rng.random() * cand.size)], shape)
-        r0, r1 = max(0, int(cr - 1.5 * r_px)), min(shape[0], int(cr + 1.5 * r_px) + 1)
-        c0, c1 = max(0, int(cc - 1.5 * r_px)), min(shape[1], int(cc + 1.5 * r_px) + 1)
-        yy, xx = np.mgrid[r0:r1, c0:c1]
-        val = 1.0 - np.hypot(yy - cr, xx - cc) / r_px + 0.35 * rough[r0:r1, c0:c1]
-        blob = rng.uniform(0.4, 1.2) * np.clip(3.0 * val, 0.0, 1.0)
-        h[r0:r1, c0:c1] = np.maximum(h[r0:r1, c0:c1], blob)
-    return h
-
-
-def _tools(shape, tools) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rasterise metal segments as shaded cylinders.
-
-    Returns:
-        mask (H, W) bool; then, for the N masked pixels: base colour (N, 3), lateral coordinate
-        u (N,) in -1..1 across the cylinder, tool index (N,).
-    """
-    rr, cc = _grid(shape)
-    best_u, idx = np.full(shape, np.inf, np.float32), np.zeros(shape, np.int32)
-    for k, (p0, p1, hw) in enumerate(tools):
-        d = p1 - p0
-        a = np.clip(((rr - p0[0]) * d[0] + (cc - p0[1]) * d[1]) / (d @ d), 0.0, 1.0)
-        dr, dc = rr - (p0[0] + a * d[0]), cc - (p0[1] + a * d[1])
-        u = np.sign(dr * d[1] - dc * d[0] + 1e-6) * np.hypot(dr, dc) / hw
-        better = np.abs(u) < np.abs(best_u)
-        best_u[better], idx[better] = u[better], k
-    mask = np.abs(best_u) < 1
-    u = best_u[mask]
-    n_z = np.sqrt(1.0 - u**2)[:, None]
-    base = np.float32([0.50, 0.52, 0.55]) * (0.2 + 0.6 * n_z) + np.float32([0.0, 0.02, 0.09])
-    return mask, base, u, idx[mask]
-
-
-def _gains(rng, frames) -> np.ndarray:
-    """Auto-exposure flicker: AR(1) jitter of ~1.5 % plus decaying jumps of 4-8 %; (T,) float."""
-    jumps = (rng.random(frames) < 0.05) * rng.choice([-1, 1], frames) * rng.uniform(0.04, 0.08)
-    jumps[rng.integers(frames // 4, frames // 2 + 1)] += rng.choice([-1, 1]) * 0.08  # at least one
-    g, jitter, jump = np.empty(frames), 0.0, 0.0
-    for t in range(frames):
-        jitter = 0.7 * jitter + rng.normal(0.0, 0.01)
-        jump = 0.7 * jump + jumps[t]
-        g[t] = 1.0 + jitter + jump
-    return np.clip(g, 0.91, 1.09)
-
-
-def _advect(texture, rr, cc, vel, t) -> np.ndarray:
-    """Periodic (H, W, C) texture carried by the flow vel (h, w, 2) at pixels rr, cc (h, w).
-
-    Two copies are displaced by vel * age, ages half a cycle apart, each restarting while its
-    cross-fade weight is zero: the pattern moves at `vel` every frame, shear stays bounded.
-
-    Returns:
-        (h, w, C) float32, about unit contrast.
-    """
-    out, norm2 = 0.0, 0.0
-    for k in range(2):
-        age = (t + k * _CYCLE_FRAMES / 2) % _CYCLE_FRAMES
-        weight = np.sin(np.pi * age / _CYCLE_FRAMES) ** 2
-        off_r, off_c = k * texture.shape[0] / 2, k * texture.shape[1] / 2
-        layer = cv2.remap(texture, cc - vel[..., 1] * age + off_c, rr - vel[..., 0] * age + off_r,
-                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-        out, norm2 = out + weight * layer, norm2 + weight**2
-    return (out / np.sqrt(norm2)).astype(np.float32)
-
-
-def _blood(base, spec, h) -> np.ndarray:
-    """Colour of blood of thickness h (...,) over a base colour (..., 3), plus `spec` (..., 1).
-
-    Beer-Lambert: thin blood tints the tissue below, thick blood is opaque dark red.
-    """
-    hh = h[..., None]
-    return base * np.exp(-_ABSORB_BGR * hh) + _SCATTER_BGR * (1 - np.exp(-2.5 * hh)) + spec
-
 
 def make_clip(spec: ClipSpec) -> Clip:
     """Render a clip; deterministic for a given spec.
@@ -386,15 +244,15 @@ def make_clip(spec: ClipSpec) -> Clip:
     shape, T = (spec.height, spec.width), spec.frames
     s = min(spec.height / 480, spec.width / 640)
     scene = _SCENES[spec.name](rng, shape, s)
-    tool_mask, tool_base, tool_u, tool_k = _tools(shape, scene.tools)
+    tool_mask, tool_base, tool_u, tool_k = rasterise_tools(shape, scene.tools)
     arrive = np.where(tool_mask, np.inf, scene.flow["arrive"]).astype(np.float32)  # tools occlude
     # Static layers: tissue, terrain shading, stains, speculars, vignetting.
     inside = np.isfinite(arrive) & (arrive < 0.7 * T)
-    stain_h = _stains(rng, tex, shape, s, inside, ~(np.isfinite(arrive) | tool_mask))
-    tissue = _tissue(rng, tex, shape, s) * scene.shade[..., None]
-    tissue = _blood(tissue, 0.0, stain_h).astype(np.float32)
-    spots = _speculars(rng, shape, s)
-    rr, cc = _grid(shape)
+    stain_h = stain_thickness(rng, tex, shape, s, inside, ~(np.isfinite(arrive) | tool_mask))
+    tissue = tissue_colour(rng, tex, shape, s) * scene.shade[..., None]
+    tissue = blood_colour(tissue, 0.0, stain_h).astype(np.float32)
+    spots = specular_spots(rng, shape, s)
+    rr, cc = pixel_grid(shape)
     light_rc = np.array(shape) * (0.5 + rng.normal(0, 0.04, 2))
     r2 = ((rr - light_rc[0]) ** 2 + (cc - light_rc[1]) ** 2) / (0.25 * np.hypot(*shape) ** 2)
     vignette = (255.0 * scene.exposure / (1.0 + r2 / scene.falloff**2) ** 2).astype(np.float32)
@@ -402,11 +260,11 @@ def make_clip(spec: ClipSpec) -> Clip:
     row_first, col_first = arrive.min(axis=1), arrive.min(axis=0)
     h_full, vel = scene.flow["h"].astype(np.float32), scene.flow["vel"].astype(np.float32)
     # Blood surface: thickness waves (-1..1) and sparse glints (0..1), periodic for BORDER_WRAP.
-    waves = np.tanh(0.8 * _noise(tex, shape, [1.2 * s + 0.3, 3 * s, 8 * s], [0.8, 1.0, 0.5]))
-    glints = np.clip(_noise(tex, shape, [1.0 * s + 0.4]) - 2.4, 0.0, 1.0)
+    waves = np.tanh(0.8 * band_noise(tex, shape, [1.2 * s + 0.3, 3 * s, 8 * s], [0.8, 1.0, 0.5]))
+    glints = np.clip(band_noise(tex, shape, [1.0 * s + 0.4]) - 2.4, 0.0, 1.0)
     texture = np.stack([waves, glints], axis=-1)
     tool_streak = rng.uniform(-0.3, 0.3, len(scene.tools))
-    gains = _gains(rng, T).astype(np.float32)
+    gains = exposure_gains(rng, T).astype(np.float32)
     frames, masks = np.empty((T, *shape, 3), np.uint8), np.zeros((T, *shape), bool)
     for t in range(T):
         g = gains[t]
@@ -417,11 +275,11 @@ def make_clip(spec: ClipSpec) -> Clip:
             a = arrive[box]
             h = np.where(a <= t, h_full[box], 0.0) * (
                 0.35 + 0.65 * np.clip((t - a) / _GROW_FRAMES, 0.0, 1.0))
-            surf = _advect(texture, rr[box], cc[box], vel[box], t)
+            surf = advect_texture(texture, rr[box], cc[box], vel[box], t)
             wave = np.clip(surf[..., 0], -1.0, 1.0)
             h *= 1.0 + 0.65 * wave  # thickness waves carried by the flow
             blood = h > _EPS
-            img[box] = _blood(tissue[box], (spots[box] * g**2 * np.exp(-6 * h))[..., None], h)
+            img[box] = blood_colour(tissue[box], (spots[box] * g**2 * np.exp(-6 * h))[..., None], h)
             sheen = blood * (0.16 * np.maximum(wave, 0.0) ** 2 + 2.5 * surf[..., 1]) * g**2
             img[box] += sheen[..., None]  # wet sheen on wave crests, glints
             masks[t][box] = blood
@@ -431,7 +289,7 @@ def make_clip(spec: ClipSpec) -> Clip:
             streak = np.exp(-(((tool_u - tool_streak[tool_k]) / width) ** 2))
             img[tool_mask] = tool_base + (1.3 * twinkle * streak).astype(np.float32)[:, None]
         out = img * (vignette * g)[..., None]
-        out += _GAUSS_LUT[tex.integers(0, 65536, out.shape, dtype=np.uint16)] * scene.noise_sigma
+        out += GAUSS_LUT[tex.integers(0, 65536, out.shape, dtype=np.uint16)] * scene.noise_sigma
         frames[t] = np.clip(out + 0.5, 0, 255).astype(np.uint8)
     return Clip(spec, frames, masks)
 
