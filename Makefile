@@ -11,13 +11,15 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-# Detection on a simulated bleeding clip; the overlay video is what a surgeon would watch.
+# The simulated cavity filling with blood, and the detector's overlay on it: the picture a
+# surgeon would watch (until the supervision app exists).
 demo: $(STAMP)
 	rm -rf $(DEMO)
-	$(VENV)/bin/clearfield sim clip channel --out $(DEMO)/clip
-	$(VENV)/bin/clearfield detect $(DEMO)/clip/frames --overlay $(DEMO)/overlay.mp4 --masks $(DEMO)/masks.npz
-	$(VENV)/bin/clearfield eval $(DEMO)/clip/frames --truth $(DEMO)/clip/truth.npz
-	@echo "Overlay video: $(DEMO)/overlay.mp4"
+	$(VENV)/bin/clearfield sim export cavity --injection top-left --frames 150 --out $(DEMO)/cavity
+	$(VENV)/bin/clearfield detect $(DEMO)/cavity/frames --overlay $(DEMO)/cavity-overlay.mp4 --masks $(DEMO)/cavity-masks.npz
+	$(VENV)/bin/clearfield eval $(DEMO)/cavity/frames --truth $(DEMO)/cavity/truth.npz
+	@echo "Simulated field: $(DEMO)/cavity/preview.mp4"
+	@echo "Detector overlay: $(DEMO)/cavity-overlay.mp4"
 
 test: $(STAMP)
 	$(PY) -m pytest -q

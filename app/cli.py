@@ -122,6 +122,52 @@ def cmd_sim_clip(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim_scenes(args: argparse.Namespace) -> int:
+    from sim.scenes import SCENES
+
+    for scene in SCENES.values():
+        print(f"{scene.name:15} {scene.description}; injection points: "
+              f"{', '.join(scene.injections)}")
+    return 0
+
+
+def cmd_sim_export(args: argparse.Namespace) -> int:
+    from sim.export import export_sequence
+    from sim.field import SurgicalField
+
+    field = SurgicalField(args.scene, args.injection, seed=args.seed, width=args.width,
+                          height=args.height)
+    with Progress(f"{args.scene}/{field.injection_name}", args.frames) as bar:
+        summary = export_sequence(field, args.frames, args.out, lambda _: bar.advance())
+    print(f"{args.scene} ({field.injection_name}): {args.frames} frames, "
+          f"{summary['duration_s']:.1f} s simulated, {summary['injected_ml']:.1f} mL injected, "
+          f"in {args.out} (frames/, truth.npz, ground_truth.npz, camera.json, preview.mp4)")
+    return 0
+
+
+def cmd_bench_detect(args: argparse.Namespace) -> int:
+    from app.benchmark import box_plot, run_detection_benchmark, table
+    from sim.scenes import DETECTION_SCENES
+
+    flows = list(FLOW_BACKENDS) if args.flow == "all" else [args.flow]
+    if args.frames < 2:
+        raise InputError(f"--frames must be at least 2, got {args.frames}")
+    config = PipelineConfig.paper() if args.preset == "paper" else PipelineConfig()
+    with Progress("bench detect", len(DETECTION_SCENES) * len(flows)) as bar:
+        result = run_detection_benchmark(flows, config, frames=args.frames,
+                                         on_step=lambda _: bar.advance())
+    print(f"Detection IoU, {result['frames']} frames a scene at 640x480, preset {args.preset}, "
+          f"{result['seconds']:.0f} s")
+    print(table(result["rows"]))
+    if args.plot:
+        box_plot(result, args.plot)
+        print(f"box plot: {args.plot}")
+    if args.json:
+        print(json.dumps({"preset": args.preset, "frames": result["frames"],
+                          "seeds": result["seeds"], "rows": result["rows"]}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sim.clips import CLIP_NAMES
 
@@ -161,6 +207,30 @@ def build_parser() -> argparse.ArgumentParser:
     clip.add_argument("--width", type=int, default=640)
     clip.add_argument("--height", type=int, default=480)
     clip.set_defaults(func=cmd_sim_clip)
+    export = sim_commands.add_parser("export", help="run a simulated field and write its "
+                                     "frames with ground truth")
+    export.add_argument("scene", help="a scene name (clearfield sim scenes lists them)")
+    export.add_argument("--injection", help="injection point (default: the scene's first)")
+    export.add_argument("--frames", type=int, default=61)
+    export.add_argument("--seed", type=int, default=0)
+    export.add_argument("--width", type=int, default=640)
+    export.add_argument("--height", type=int, default=480)
+    export.add_argument("--out", type=Path, required=True)
+    export.set_defaults(func=cmd_sim_export)
+    scenes = sim_commands.add_parser("scenes", help="list the simulated scenes")
+    scenes.set_defaults(func=cmd_sim_scenes)
+    bench = commands.add_parser("bench", help="benchmarks")
+    bench_commands = bench.add_subparsers(dest="bench_command", required=True)
+    bench_detect = bench_commands.add_parser(
+        "detect", help="IoU of pipeline and threshold-only detection on the six simulated "
+        "scenes (the paper's Fig. 5)")
+    bench_detect.add_argument("--flow", choices=("all", *FLOW_BACKENDS), default="all")
+    bench_detect.add_argument("--preset", choices=("default", "paper"), default="default")
+    bench_detect.add_argument("--frames", type=int, default=61,
+                              help="frames a scene (the paper's 61 by default)")
+    bench_detect.add_argument("--plot", type=Path, help="write a box plot (PNG)")
+    bench_detect.add_argument("--json", action="store_true", help="end with one JSON line")
+    bench_detect.set_defaults(func=cmd_bench_detect)
     return parser
 
 

@@ -2,8 +2,9 @@
 
 speed  - ms per frame per stage and for Pipeline.step at three input sizes, every
          flow backend; the planner alone on large regions; peak RSS of a 640x480 stream.
-detect - mean and median IoU per scene, backend and preset, pipeline against
-         the threshold-only baseline, on the procedural clips of sim.clips.
+sim    - ms per fluid step and per 640x480 render of the simulated field, per scene.
+detect - mean and median IoU per scene, backend and preset, pipeline against the
+         threshold-only baseline, on the six simulated detection scenes; box plots.
 Results also go to bench-out/<name>.json.
 """
 
@@ -14,21 +15,22 @@ import json
 import sys
 from pathlib import Path
 
-from bench import detect, speed
+from bench import detect, sim, speed
 from bench.machine import describe
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("which", nargs="?", choices=("speed", "detect", "all"), default="all")
+    parser.add_argument("which", nargs="?", choices=("speed", "sim", "detect", "all"),
+                        default="all")
     parser.add_argument("--out", type=Path, default=Path("bench-out"))
     args = parser.parse_args()
     print(f"machine: {describe()}\n")
     args.out.mkdir(parents=True, exist_ok=True)
-    for name, module in (("speed", speed), ("detect", detect)):
+    for name, module in (("speed", speed), ("sim", sim), ("detect", detect)):
         if args.which in (name, "all"):
-            results = module.run()
+            results = module.run(args.out)
             (args.out / f"{name}.json").write_text(json.dumps(results, indent=1))
             print()
     return 0

@@ -98,7 +98,7 @@ def peak_rss_mb() -> tuple[float, float, float]:
     return peak_kb / 1024, before_kb / 1024, after_kb / 1024
 
 
-def run() -> dict:
+def run(out=None) -> dict:
     default = PipelineConfig()
     print(f"== Pipeline.step, ms per frame (median / p95), default config "
           f"(flow_scale {default.flow_scale:g}, gamma_o {default.hmm.gamma_o:g}), "

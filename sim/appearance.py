@@ -143,24 +143,61 @@ def exposure_gains(rng, frames) -> np.ndarray:
     return np.clip(g, 0.91, 1.09)
 
 
-def advect_texture(texture, rr, cc, vel, t) -> np.ndarray:
+def sample_points(image: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                   border: int = cv2.BORDER_REPLICATE) -> np.ndarray:
+    """Bilinear samples of an (H, W[, C]) float32 image at n points: (n[, C]).
+
+    cv2.remap wants 2-D maps under 32767 a side, so the points are laid out in rows of 1024.
+    """
+    n = rows.size
+    width = 1024
+    pad = (-n) % width
+    shape = ((n + pad) // width, width)
+    map_r = np.pad(rows.astype(np.float32), (0, pad)).reshape(shape)
+    map_c = np.pad(cols.astype(np.float32), (0, pad)).reshape(shape)
+    out = cv2.remap(image, map_c, map_r, cv2.INTER_LINEAR, borderMode=border)
+    return out.reshape((-1,) + image.shape[2:])[:n]
+
+
+def advect_texture(texture, rr, cc, vel, t, feature_px: float | None = None) -> np.ndarray:
     """Periodic (H, W, C) texture carried by the flow vel (h, w, 2) at pixels rr, cc (h, w).
 
     Two copies are displaced by vel * age, ages half a cycle apart, each restarting while its
     cross-fade weight is zero: the pattern moves at `vel` every frame, shear stays bounded.
 
+    With `feature_px` (the texture's correlation length) both copies start from the same
+    place, so that still blood (vel = 0) shows a perfectly still surface, and the blend is
+    normalised by its expected contrast given how far apart the copies have drifted.
+    Without it (the procedural clips) the copies are offset by half the texture.
+
     Returns:
         (h, w, C) float32, about unit contrast.
     """
-    out, norm2 = 0.0, 0.0
+    layers, weights, ages = [], [], []
     for k in range(2):
         age = (t + k * CYCLE_FRAMES / 2) % CYCLE_FRAMES
-        weight = np.sin(np.pi * age / CYCLE_FRAMES) ** 2
-        off_r, off_c = k * texture.shape[0] / 2, k * texture.shape[1] / 2
-        layer = cv2.remap(texture, cc - vel[..., 1] * age + off_c, rr - vel[..., 0] * age + off_r,
-                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-        out, norm2 = out + weight * layer, norm2 + weight**2
-    return (out / np.sqrt(norm2)).astype(np.float32)
+        off = 0.0 if feature_px else 0.5 * k
+        map_c = (cc - vel[..., 1] * np.float32(age) + np.float32(off * texture.shape[1]))
+        map_r = (rr - vel[..., 0] * np.float32(age) + np.float32(off * texture.shape[0]))
+        if map_c.ndim == 1:  # points, not an image
+            layers.append(sample_points(texture, map_r, map_c, cv2.BORDER_WRAP))
+        else:
+            layers.append(cv2.remap(texture, map_c.astype(np.float32), map_r.astype(np.float32),
+                                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP))
+        weights.append(float(np.sin(np.pi * age / CYCLE_FRAMES) ** 2))
+        ages.append(age)
+    (w0, w1), (a, b) = weights, layers
+    out = cv2.addWeighted(a, w0, b, w1, 0.0)
+    if not feature_px:
+        return (out / np.float32(np.hypot(w0, w1))).astype(np.float32)
+    # Expected contrast of the blend: the copies are correlated exp(-(drift / feature)^2).
+    drift = cv2.magnitude(vel[..., 0].astype(np.float32), vel[..., 1].astype(np.float32))
+    drift *= np.float32(abs(ages[0] - ages[1]) / feature_px)
+    correlation = np.exp(-(drift * drift))
+    inv_norm = 1.0 / np.sqrt(np.float32(w0 * w0 + w1 * w1) + np.float32(2 * w0 * w1) * correlation)
+    channels = out.shape[-1]
+    return cv2.multiply(out, cv2.merge([inv_norm] * channels) if out.ndim == 3 else
+                        np.repeat(inv_norm[:, None], channels, axis=1))
 
 
 def blood_colour(base, spec, h) -> np.ndarray:

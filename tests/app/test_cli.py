@@ -130,3 +130,49 @@ def test_sim_clip_writes_a_clip(tmp_path, capsys):
                         "--width", "160", "--height", "120"], capsys)
     assert code == 0
     assert len(list((tmp_path / "p" / "frames").glob("*.png"))) == 5
+
+
+def test_sim_export_then_eval(tmp_path, capsys):
+    out = tmp_path / "d"
+    code, text, _ = run(["sim", "export", "cavity", "--injection", "top-left", "--frames", "12",
+                         "--width", "320", "--height", "240", "--out", out], capsys)
+    assert code == 0 and "top-left" in text
+    assert len(list((out / "frames").glob("*.png"))) == 12
+    with np.load(out / "ground_truth.npz") as truth:
+        assert truth["flow_px"].shape == (12, 240, 320, 2)
+        assert truth["thickness_mm"].shape == truth["depth_mm"].shape == (12, 240, 320)
+        assert truth["liquid_ml"].shape == (12,) and truth["liquid_ml"][-1] > 0
+    camera = json.loads((out / "camera.json").read_text())
+    assert np.array(camera["K"]).shape == (3, 3) and camera["sequence"]["injection"] == "top-left"
+    code, text, _ = run(["eval", out / "frames", "--truth", out / "truth.npz", "--json"], capsys)
+    assert code == 0 and len(json.loads(text.strip().splitlines()[-1])["per_frame"]) == 12
+    assert "not empty" in errors(["sim", "export", "cavity", "--frames", "2", "--out", out],
+                                 capsys)
+
+
+def test_sim_export_names_the_valid_scenes_and_injections(tmp_path, capsys):
+    line = errors(["sim", "export", "kidney", "--out", tmp_path / "x"], capsys)
+    assert "cavity" in line and "dim-clamp" in line
+    line = errors(["sim", "export", "cavity", "--injection", "middle", "--out", tmp_path / "y"],
+                  capsys)
+    assert "top-left, top-right, bottom-left, bottom-right" in line
+
+
+def test_sim_scenes_lists_the_catalogue(capsys):
+    code, text, _ = run(["sim", "scenes"], capsys)
+    assert code == 0 and "cavity" in text and "bottom-left" in text and "shallow-spread" in text
+
+
+@pytest.mark.slow
+def test_bench_detect_json_and_plot(tmp_path, capsys):
+    plot = tmp_path / "box.png"
+    code, text, _ = run(["bench", "detect", "--flow", "dis", "--frames", "6", "--plot", plot,
+                         "--json"], capsys)
+    assert code == 0
+    rows = json.loads(text.strip().splitlines()[-1])["rows"]
+    assert len(rows) == 6 * 2  # six scenes, pipeline and threshold
+    assert {r["method"] for r in rows} == {"pipeline", "threshold"}
+    for r in rows:
+        assert {"scene", "flow", "method", "mean_iou", "median_iou"} <= set(r)
+        assert 0.0 <= r["mean_iou"] <= 1.0
+    assert cv2.imread(str(plot)) is not None

@@ -1,0 +1,114 @@
+"""The detection benchmark (the paper's Fig. 5): IoU of the pipeline against threshold-only
+detection on the six simulated detection scenes, per flow backend."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from app.evaluation import METHODS, score_stream
+from core import PipelineConfig
+from sim.field import SurgicalField
+from sim.scenes import DETECTION_SCENES
+
+__all__ = ["BENCH_FRAMES", "BENCH_SEEDS", "box_plot", "run_detection_benchmark", "table"]
+
+BENCH_FRAMES = 61  # as the paper's simulated scenes
+BENCH_SEEDS = {name: 1000 + i for i, name in enumerate(DETECTION_SCENES)}  # fixed, not tuned on
+
+
+def scene_frames(scene: str, frames: int = BENCH_FRAMES) -> tuple[list, dict]:
+    """The scene's benchmark sequence: (images, {frame: truth mask})."""
+    field = SurgicalField(scene, seed=BENCH_SEEDS[scene])
+    images, truth = [], {}
+    for t in range(frames):
+        frame = field.next_frame()
+        images.append(frame.image)
+        truth[t] = frame.mask
+    return images, truth
+
+
+def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None = None,
+                            scenes: Sequence[str] = DETECTION_SCENES,
+                            frames: int = BENCH_FRAMES,
+                            on_step: Callable[[str], None] | None = None) -> dict:
+    """Score every scene with every flow backend; returns {"rows": [...], "per_frame": {...}}.
+
+    Each row holds scene, flow, method, mean_iou, median_iou and frames; per_frame maps
+    "scene/flow/method" to the list of per-frame IoUs (for the box plot).
+    """
+    config = config or PipelineConfig()
+    rows, per_frame = [], {}
+    tic = time.perf_counter()
+    for scene in scenes:
+        images, truth = scene_frames(scene, frames)
+        for flow in flows:
+            scores = score_stream(images, truth, config.with_flow(flow), METHODS)
+            for method in METHODS:
+                values = np.array([scores[method][t] for t in sorted(scores[method])])
+                rows.append({"scene": scene, "flow": flow, "method": method,
+                             "mean_iou": float(values.mean()),
+                             "median_iou": float(np.median(values)), "frames": len(values)})
+                per_frame[f"{scene}/{flow}/{method}"] = values.tolist()
+            if on_step:
+                on_step(f"{scene}/{flow}")
+    return {"rows": rows, "per_frame": per_frame, "seconds": time.perf_counter() - tic,
+            "seeds": BENCH_SEEDS, "frames": frames}
+
+
+def table(rows: list[dict]) -> str:
+    """A readable table: one line per scene and backend, pipeline and threshold side by side,
+    then the mean over scenes per backend."""
+    index = {(r["scene"], r["flow"], r["method"]): r for r in rows}
+    scenes = list(dict.fromkeys(r["scene"] for r in rows))
+    flows = list(dict.fromkeys(r["flow"] for r in rows))
+    lines = [f"{'scene':>15} {'flow':>9} {'pipeline mean/median':>22} "
+             f"{'threshold mean/median':>22}"]
+    for scene in scenes:
+        for flow in flows:
+            p, t = index[(scene, flow, "pipeline")], index[(scene, flow, "threshold")]
+            lines.append(f"{scene:>15} {flow:>9} {p['mean_iou']:12.3f} / {p['median_iou']:.3f}"
+                         f" {t['mean_iou']:12.3f} / {t['median_iou']:.3f}")
+    for flow in flows:
+        p = np.mean([index[(s, flow, "pipeline")]["mean_iou"] for s in scenes])
+        t = np.mean([index[(s, flow, "threshold")]["mean_iou"] for s in scenes])
+        lines.append(f"{'all scenes':>15} {flow:>9} {p:12.3f}{'':8} {t:12.3f}")
+    return "\n".join(lines)
+
+
+def box_plot(result: dict, path) -> None:
+    """A box plot per scene, pipeline and threshold side by side for each backend (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["rows"]
+    scenes = list(dict.fromkeys(r["scene"] for r in rows))
+    flows = list(dict.fromkeys(r["flow"] for r in rows))
+    fig, axes = plt.subplots(1, len(flows), figsize=(5.5 * len(flows), 4.2), squeeze=False,
+                             sharey=True)
+    colours = {"pipeline": "#2f6fb0", "threshold": "#c8553d"}
+    for ax, flow in zip(axes[0], flows, strict=True):
+        for m, method in enumerate(METHODS):
+            data = [result["per_frame"][f"{s}/{flow}/{method}"] for s in scenes]
+            positions = np.arange(len(scenes)) * 3 + m
+            box = ax.boxplot(data, positions=positions, widths=0.8, patch_artist=True,
+                             flierprops={"markersize": 3, "alpha": 0.5})
+            for patch in box["boxes"]:
+                patch.set_facecolor(colours[method])
+                patch.set_alpha(0.75)
+            ax.plot([], [], color=colours[method], lw=8, alpha=0.75, label=method)
+        ax.set_xticks(np.arange(len(scenes)) * 3 + 0.5, scenes, rotation=30, ha="right")
+        ax.set_title(f"flow: {flow}")
+        ax.set_ylim(0, 1)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel("IoU per frame")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper right", ncols=2)
+    fig.suptitle(f"Blood-flow detection on the simulated scenes ({result['frames']} frames each)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,112 @@
+"""The simulated surgical field: a scene's tissue, the blood on it, and the scope that sees it.
+
+One object owns the fluid (sim.fluid), the endoscope (sim.render) and the clock. The
+caller advances time (`advance`, with the suction tip as a sink when the arm is in) and
+takes pictures (`capture`); `next_frame` does one camera period of both.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.fluid import FluidParams, FluidSim, Sink, Source
+from sim.render import Endoscope
+from sim.scenes import Scene, build_terrain, get_scene
+
+__all__ = ["FieldFrame", "SurgicalField"]
+
+
+@dataclass(frozen=True, eq=False)
+class FieldFrame:
+    """One camera frame and its ground truth (see Endoscope.render for the arrays)."""
+
+    index: int
+    time_s: float
+    image: np.ndarray
+    mask: np.ndarray
+    thickness_mm: np.ndarray
+    flow_px: np.ndarray
+    tool_mask: np.ndarray
+    depth_mm: np.ndarray
+
+
+class _Flicker:
+    """Auto-exposure gain, frame by frame: AR(1) jitter of ~1.5 % and decaying jumps of 4-8 %."""
+
+    def __init__(self, rng: np.random.Generator, scale: float) -> None:
+        self.rng, self.scale, self.jitter, self.jump = rng, scale, 0.0, 0.0
+
+    def next(self) -> float:
+        rng = self.rng
+        self.jitter = 0.7 * self.jitter + rng.normal(0.0, 0.01)
+        kick = rng.choice([-1, 1]) * rng.uniform(0.04, 0.08) if rng.random() < 0.05 else 0.0
+        self.jump = 0.7 * self.jump + kick
+        return float(np.clip(1.0 + self.scale * (self.jitter + self.jump), 0.91, 1.09))
+
+
+class SurgicalField:
+    """A scene with blood injected at one of its injection points, seen by the endoscope.
+
+    Args:
+        scene: a scene name from sim.scenes.SCENES, or a Scene.
+        injection: the injection point's name (None: the scene's first).
+        seed: seeds the terrain's roughness, the textures, flicker and sensor noise.
+        width, height: image size.
+        fps: camera frame rate.
+        fluid_params: the fluid's constants; the scene's cell size is always used.
+    """
+
+    def __init__(self, scene: str | Scene, injection: str | None = None, seed: int = 0,
+                 width: int = 640, height: int = 480, fps: float = 30.0,
+                 fluid_params: FluidParams | None = None) -> None:
+        self.scene = get_scene(scene) if isinstance(scene, str) else scene
+        self.injection_name = injection or next(iter(self.scene.injections))
+        inj = self.scene.injection(self.injection_name)
+        if not fps > 0:
+            raise ValueError(f"fps must be positive, got {fps}")
+        self.fps = fps
+        self.terrain_mm = build_terrain(self.scene, seed)
+        cell = self.scene.cell_mm
+        params = fluid_params or FluidParams()
+        params = FluidParams(**{**params.__dict__, "cell_mm": cell})
+        source = Source(cell=(int(inj.xy_mm[1] / cell), int(inj.xy_mm[0] / cell)),
+                        rate_ml_s=inj.rate_ml_s, total_ml=inj.total_ml,
+                        radius_cells=max(1.0, inj.radius_mm / cell))
+        self.fluid = FluidSim(self.terrain_mm, params, [source])
+        self.endoscope = Endoscope(self.scene, self.terrain_mm, seed, width, height)
+        rng = np.random.default_rng([seed, 41])
+        self._flicker = _Flicker(rng, self.scene.lighting.flicker)
+        self._twinkle = np.random.default_rng([seed, 43])
+        self._noise = np.random.default_rng([seed, 47])
+        self.frame_index = 0
+        self.gain = 1.0
+
+    @property
+    def time_s(self) -> float:
+        return self.fluid.time_s
+
+    def advance(self, dt_s: float, sinks: Sequence[Sink] = ()) -> None:
+        """Let dt_s of simulated time pass (the fluid sub-steps as it must)."""
+        self.fluid.step(dt_s, sinks)
+
+    def capture(self, right: bool = False) -> FieldFrame:
+        """The camera's picture of the field now (the right camera of the pair if asked).
+
+        A left capture starts a new frame (new exposure gain, texture phase); a right
+        capture reuses the last left frame's gain so the pair is one exposure.
+        """
+        if not right:
+            self.gain = self._flicker.next()
+            self.frame_index += 1
+        out = self.endoscope.render(self.fluid.depth_mm, self.fluid.velocity_mm_s(),
+                                    self.frame_index, self.gain, self._twinkle, self._noise,
+                                    self.fps, right=right)
+        return FieldFrame(self.frame_index - 1, self.time_s, **out)
+
+    def next_frame(self, sinks: Sequence[Sink] = ()) -> FieldFrame:
+        """One camera period: the fluid advances 1/fps, then the camera takes its picture."""
+        self.advance(1.0 / self.fps, sinks)
+        return self.capture()
