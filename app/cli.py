@@ -168,6 +168,23 @@ def cmd_bench_detect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_suction(args: argparse.Namespace) -> int:
+    from app.suction_bench import INJECTIONS, run_suction_benchmark, table
+
+    if args.trials < 1:
+        raise InputError(f"--trials must be at least 1, got {args.trials}")
+    modes = ["paper", "closed-loop"] if args.mode == "both" else [args.mode]
+    with Progress("bench suction", args.trials * len(modes) * len(INJECTIONS)) as bar:
+        result = run_suction_benchmark(args.trials, modes,
+                                       on_trial=lambda *_: bar.advance())
+    print(f"Suction trials in the simulated cavity, {args.trials} a point and mode, "
+          f"mean +- sd ({result['seconds']:.0f} s)")
+    print(table(result["rows"]))
+    if args.json:
+        print(json.dumps({"trials": args.trials, "rows": result["rows"]}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sim.clips import CLIP_NAMES
 
@@ -231,6 +248,14 @@ def build_parser() -> argparse.ArgumentParser:
     bench_detect.add_argument("--plot", type=Path, help="write a box plot (PNG)")
     bench_detect.add_argument("--json", action="store_true", help="end with one JSON line")
     bench_detect.set_defaults(func=cmd_bench_detect)
+    bench_suction = bench_commands.add_parser(
+        "suction", help="autonomous suction trials at the cavity's four injection points "
+        "(the paper's Table I)")
+    bench_suction.add_argument("--trials", type=int, default=10, help="trials a point and mode")
+    bench_suction.add_argument("--mode", choices=("paper", "closed-loop", "both"),
+                               default="both")
+    bench_suction.add_argument("--json", action="store_true", help="end with one JSON line")
+    bench_suction.set_defaults(func=cmd_bench_suction)
     return parser
 
 

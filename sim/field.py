@@ -57,11 +57,13 @@ class SurgicalField:
         width, height: image size.
         fps: camera frame rate.
         fluid_params: the fluid's constants; the scene's cell size is always used.
+        injection_ml, injection_rate_ml_s: override the injection point's volume and rate.
     """
 
     def __init__(self, scene: str | Scene, injection: str | None = None, seed: int = 0,
                  width: int = 640, height: int = 480, fps: float = 30.0,
-                 fluid_params: FluidParams | None = None) -> None:
+                 fluid_params: FluidParams | None = None, injection_ml: float | None = None,
+                 injection_rate_ml_s: float | None = None) -> None:
         self.scene = get_scene(scene) if isinstance(scene, str) else scene
         self.injection_name = injection or next(iter(self.scene.injections))
         inj = self.scene.injection(self.injection_name)
@@ -73,7 +75,9 @@ class SurgicalField:
         params = fluid_params or FluidParams()
         params = FluidParams(**{**params.__dict__, "cell_mm": cell})
         source = Source(cell=(int(inj.xy_mm[1] / cell), int(inj.xy_mm[0] / cell)),
-                        rate_ml_s=inj.rate_ml_s, total_ml=inj.total_ml,
+                        rate_ml_s=inj.rate_ml_s if injection_rate_ml_s is None
+                        else injection_rate_ml_s,
+                        total_ml=inj.total_ml if injection_ml is None else injection_ml,
                         radius_cells=max(1.0, inj.radius_mm / cell))
         self.fluid = FluidSim(self.terrain_mm, params, [source])
         self.endoscope = Endoscope(self.scene, self.terrain_mm, seed, width, height)
@@ -92,18 +96,20 @@ class SurgicalField:
         """Let dt_s of simulated time pass (the fluid sub-steps as it must)."""
         self.fluid.step(dt_s, sinks)
 
-    def capture(self, right: bool = False) -> FieldFrame:
+    def capture(self, right: bool = False,
+                shafts_mm: Sequence[tuple[np.ndarray, np.ndarray, float]] = ()) -> FieldFrame:
         """The camera's picture of the field now (the right camera of the pair if asked).
 
         A left capture starts a new frame (new exposure gain, texture phase); a right
-        capture reuses the last left frame's gain so the pair is one exposure.
+        capture reuses the last left frame's gain so the pair is one exposure. `shafts_mm`
+        are instruments in view ((start, end, radius) in world mm), e.g. the arm's tool.
         """
         if not right:
             self.gain = self._flicker.next()
             self.frame_index += 1
         out = self.endoscope.render(self.fluid.depth_mm, self.fluid.velocity_mm_s(),
                                     self.frame_index, self.gain, self._twinkle, self._noise,
-                                    self.fps, right=right)
+                                    self.fps, right=right, shafts_mm=shafts_mm)
         return FieldFrame(self.frame_index - 1, self.time_s, **out)
 
     def next_frame(self, sinks: Sequence[Sink] = ()) -> FieldFrame:

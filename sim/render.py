@@ -16,6 +16,7 @@ and sensor noise.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -234,9 +235,36 @@ class Endoscope:
         mask, base, u, index = rasterise_tools((k.height, k.width), px)
         return mask, base, u, index, len(segments)
 
+    def _shaft_segment(self, view: View, start_mm: np.ndarray, end_mm: np.ndarray,
+                       radius_mm: float):
+        """A straight instrument in this view: ((row0, col0), mask, base colour, u) over the
+        window of the image it covers, or None when it is out of view."""
+        k = self.intrinsics
+        cam = np.asarray(view.camera.position_mm)
+        a, b = np.asarray(start_mm, float) - cam, np.asarray(end_mm, float) - cam
+        near = 5.0
+        if a[2] < near and b[2] < near:
+            return None
+        if a[2] < near or b[2] < near:
+            t = (near - a[2]) / (b[2] - a[2])
+            cut = a + t * (b - a)
+            a, b = (cut, b) if a[2] < near else (a, cut)
+        ends = [np.array([k.fy * p[1] / p[2] + k.cy, k.fx * p[0] / p[2] + k.cx]) for p in (a, b)]
+        half = radius_mm * k.fx / (0.5 * (a[2] + b[2]))
+        lo = np.floor(np.minimum(*ends) - half - 1).astype(int)
+        hi = np.ceil(np.maximum(*ends) + half + 2).astype(int)
+        lo = np.maximum(lo, 0)
+        hi = np.minimum(hi, [k.height, k.width])
+        if np.any(hi <= lo):
+            return None
+        shape = (int(hi[0] - lo[0]), int(hi[1] - lo[1]))
+        mask, base, u, _ = rasterise_tools(shape, [(ends[0] - lo, ends[1] - lo, half)])
+        return (int(lo[0]), int(lo[1])), mask, base, u
+
     def render(self, blood_mm: np.ndarray, velocity_mm_s: np.ndarray, frame_index: int,
                gain: float, twinkle_rng: np.random.Generator, noise_rng: np.random.Generator,
-               fps: float = 30.0, right: bool = False) -> dict:
+               fps: float = 30.0, right: bool = False,
+               shafts_mm: Sequence[tuple[np.ndarray, np.ndarray, float]] = ()) -> dict:
         """One frame of the camera.
 
         Args:
@@ -247,6 +275,8 @@ class Endoscope:
             twinkle_rng, noise_rng: randomness of instrument highlights and sensor noise.
             fps: frame rate, to turn mm/s into px/frame.
             right: render the right camera of the stereo pair instead of the left.
+            shafts_mm: moving instruments (the arm's suction tool): (start, end, radius) in
+                world mm, drawn as metal cylinders over everything else.
 
         Returns:
             dict with "image" uint8 (H, W, 3) BGR and the truth of this view: "mask" bool
@@ -299,6 +329,18 @@ class Endoscope:
             twinkle = np.exp(twinkle_rng.normal(0.0, 0.5, n))[index] * g2
             width = 0.12 * np.exp(twinkle_rng.normal(0.0, 0.3, n))[index]
             image[mask] = base + (1.3 * twinkle * np.exp(-((u / width) ** 2)))[:, None]
+        for segment in (self._shaft_segment(view, *shaft) for shaft in shafts_mm):
+            if segment is None:
+                continue
+            (r0, c0), mask, base, u = segment
+            h, w = mask.shape
+            window = np.s_[r0:r0 + h, c0:c0 + w]
+            shine = 1.0 * np.exp(-(((u - 0.3) / 0.15) ** 2)) * g2
+            image[window][mask] = base + shine[:, None]
+            tool_mask[window] |= mask
+            present[window] &= ~mask
+            depth[window][mask] = 0.0
+            flow_rc[window][mask] = 0.0
         out = cv2.multiply(image, static["vignette3"], scale=float(gain))
         # Sensor noise, fresh each frame: random bytes through a 256-entry inverse normal
         # table (Gaussian to +-2.9 sigma), 10x cheaper than drawing normals; then 8 bits,

@@ -1,0 +1,73 @@
+"""The suction benchmark: the paper's Table I (Sec. IV-D) reproduced in simulation."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from sim.trial import Trial, TrialConfig
+
+__all__ = ["INJECTIONS", "PAPER_TABLE_I", "run_suction_benchmark", "table"]
+
+INJECTIONS = ("top-left", "top-right", "bottom-left", "bottom-right")
+# Table I: liquid suctioned %, time to react s, time to execute s (means of ten trials).
+PAPER_TABLE_I = {"top-left": (96.7, 4.1, 45.3), "top-right": (93.6, 2.6, 47.4),
+                 "bottom-left": (96.1, 4.7, 23.9), "bottom-right": (96.8, 6.4, 38.1)}
+COLUMNS = ("liquid_suctioned_pct", "time_to_react_s", "time_to_execute_s", "max_penetration_mm",
+           "path_length_mm")
+
+
+def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfig | None = None,
+                          injections: Sequence[str] = INJECTIONS,
+                          on_trial: Callable[[str, str, int, dict], None] | None = None) -> dict:
+    """`trials` trials (seeds 0..trials-1) per injection point and mode.
+
+    Returns {"rows": [...], "trials": [...]}: a row per injection and mode with the mean and
+    the standard deviation ("*_sd") of each metric over its trials; every trial's metrics.
+    """
+    base = base or TrialConfig()
+    rows, every = [], []
+    tic = time.perf_counter()
+    for mode in modes:
+        for injection in injections:
+            runs = []
+            for seed in range(trials):
+                config = TrialConfig(**{**base.__dict__, "injection": injection, "mode": mode,
+                                        "seed": seed})
+                metrics = Trial(config).run().as_dict()
+                metrics.update(injection=injection, mode=mode, seed=seed)
+                runs.append(metrics)
+                every.append(metrics)
+                if on_trial:
+                    on_trial(mode, injection, seed, metrics)
+            row = {"injection": injection, "mode": mode, "trials": trials}
+            for column in COLUMNS:
+                values = np.array([r[column] for r in runs if r[column] is not None], float)
+                row[column] = float(values.mean()) if values.size else None
+                row[column + "_sd"] = float(values.std()) if values.size else None
+            row["reacted"] = sum(r["time_to_react_s"] is not None for r in runs)
+            rows.append(row)
+    return {"rows": rows, "trials": every, "seconds": time.perf_counter() - tic}
+
+
+def _cell(row: dict, column: str, fmt: str) -> str:
+    value, spread = row[column], row[column + "_sd"]
+    return "-" if value is None else f"{value:{fmt}} +-{spread:{fmt}}"
+
+
+def table(rows: list[dict]) -> str:
+    """Table I of the paper beside ClearField's, per injection point and mode."""
+    lines = [f"{'injection':>13} {'mode':>11} | {'suctioned %':>15} {'react s':>13} "
+             f"{'execute s':>13} {'penetr. mm':>13} | paper: {'%':>5} {'react':>6} "
+             f"{'execute':>7}"]
+    for row in rows:
+        paper = PAPER_TABLE_I[row["injection"]]
+        lines.append(f"{row['injection']:>13} {row['mode']:>11} | "
+                     f"{_cell(row, 'liquid_suctioned_pct', '5.1f'):>15} "
+                     f"{_cell(row, 'time_to_react_s', '4.1f'):>13} "
+                     f"{_cell(row, 'time_to_execute_s', '4.1f'):>13} "
+                     f"{_cell(row, 'max_penetration_mm', '4.1f'):>13} | "
+                     f"       {paper[0]:5.1f} {paper[1]:6.1f} {paper[2]:7.1f}")
+    return "\n".join(lines)
