@@ -30,6 +30,7 @@ __all__ = ["DH", "JOINT_LIMITS", "MIN_TIP_DISTANCE_M", "TOOL_LENGTH_M", "IKError
 TOOL_LENGTH_M = 0.4162  # ClearField's straight suction tool, mounting point to tip
 INSERTION_OFFSET_M = -0.4318  # the insertion joint's offset in the dVRK's DH table
 MIN_TIP_DISTANCE_M = 0.045 + 0.002  # the dVRK keeps the tip 45 mm (+2 mm) from the RCM
+_ROUNDING = 1e-12  # rad or m: a limit reached through fk then ik is still within it
 
 
 @dataclass(frozen=True)
@@ -117,7 +118,8 @@ def ik_tip(p: np.ndarray) -> np.ndarray:
                   r - INSERTION_OFFSET_M - TOOL_LENGTH_M])
     names = ("outer yaw", "outer pitch", "insertion")
     for name, value, (low, high) in zip(names, q, JOINT_LIMITS, strict=True):
-        if not low <= value <= high:
+        if not low - _ROUNDING <= value <= high + _ROUNDING:
             raise IKError(f"tip target {np.round(1e3 * p, 1).tolist()} mm needs {name} "
                           f"{value:.3f}, outside its limits [{low}, {high}]")
-    return q
+    # Only floating-point rounding (a few ulps past a limit) is absorbed here.
+    return np.clip(q, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
