@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from core import PipelineConfig
 from sim.trial import Trial, TrialConfig
 
 __all__ = ["INJECTIONS", "PAPER_TABLE_I", "run_suction_benchmark", "table"]
@@ -15,6 +17,10 @@ INJECTIONS = ("top-left", "top-right", "bottom-left", "bottom-right")
 # Table I: liquid suctioned %, time to react s, time to execute s (means of ten trials).
 PAPER_TABLE_I = {"top-left": (96.7, 4.1, 45.3), "top-right": (93.6, 2.6, 47.4),
                  "bottom-left": (96.1, 4.7, 23.9), "bottom-right": (96.8, 6.4, 38.1)}
+# The benchmark renders at 320x240 with the flow at 1/2 of it: the detector works on the
+# same 160x120 grid as the default config at 640x480, for a quarter of the rendering.
+BENCH_CONFIG = TrialConfig(width=320, height=240,
+                           pipeline=dataclasses.replace(PipelineConfig(), flow_scale=0.5))
 COLUMNS = ("liquid_suctioned_pct", "time_to_react_s", "time_to_execute_s", "max_penetration_mm",
            "path_length_mm")
 
@@ -27,7 +33,7 @@ def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfi
     Returns {"rows": [...], "trials": [...]}: a row per injection and mode with the mean and
     the standard deviation ("*_sd") of each metric over its trials; every trial's metrics.
     """
-    base = base or TrialConfig()
+    base = base or BENCH_CONFIG
     rows, every = [], []
     tic = time.perf_counter()
     for mode in modes:
@@ -36,7 +42,8 @@ def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfi
             for seed in range(trials):
                 config = TrialConfig(**{**base.__dict__, "injection": injection, "mode": mode,
                                         "seed": seed})
-                metrics = Trial(config).run().as_dict()
+                with Trial(config) as trial:
+                    metrics = trial.run().as_dict()
                 metrics.update(injection=injection, mode=mode, seed=seed)
                 runs.append(metrics)
                 every.append(metrics)

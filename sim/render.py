@@ -98,7 +98,7 @@ class View:
     px_per_mm: np.ndarray
 
 
-def _cast(camera: Camera, terrain_mm: np.ndarray, cell_mm: float, iterations: int = 6) -> View:
+def _cast(camera: Camera, terrain_mm: np.ndarray, cell_mm: float, iterations: int = 24) -> View:
     """Ray-cast the height field for every pixel (fixed point on the hit's height)."""
     k = camera.intrinsics
     rows, cols = pixel_grid((k.height, k.width))
@@ -107,11 +107,14 @@ def _cast(camera: Camera, terrain_mm: np.ndarray, cell_mm: float, iterations: in
     cam_x, cam_y, cam_z = camera.position_mm
     terrain = terrain_mm.astype(np.float32)
     depth = np.full((k.height, k.width), -cam_z - float(np.median(terrain)), np.float32)
-    for _ in range(iterations):
+    for step in range(iterations):
         gc = (cam_x + depth * ray_x) / cell_mm - 0.5
         gr = (cam_y + depth * ray_y) / cell_mm - 0.5
         height = cv2.remap(terrain, gc, gr, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        depth = -cam_z - height  # the camera is at z = cam_z < 0, the tissue at z = -height
+        target = -cam_z - height  # the camera is at z = cam_z < 0, the tissue at z = -height
+        # Relaxed after the first steps: on the cavity's steep walls the plain fixed point
+        # oscillates instead of converging.
+        depth = target if step < 3 else 0.5 * (depth + target)
     grid_rc = np.stack([gr, gc], axis=-1).astype(np.float32)
     return View(camera, grid_rc, depth.astype(np.float32), (k.fx / depth).astype(np.float32))
 

@@ -1,0 +1,100 @@
+"""The suction trial end to end, and its hook, abort and bookkeeping."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from app.suction_bench import BENCH_CONFIG
+from sim.trial import Decision, Trial, TrialConfig, auto_approve
+
+
+@pytest.fixture
+def make_trial():
+    """Trials made through this are closed (their PyBullet client released) afterwards."""
+    trials = []
+
+    def make(config, hook=auto_approve):
+        trials.append(Trial(config, hook))
+        return trials[-1]
+
+    yield make
+    for trial in trials:
+        trial.close()
+
+
+SHORT = dataclasses.replace(BENCH_CONFIG, injected_ml=8.0, injection_rate_ml_s=2.0,
+                            max_duration_s=25.0, mode="closed-loop", injection="bottom-left")
+
+
+@pytest.mark.slow
+def test_a_short_closed_loop_trial_removes_most_of_the_blood(make_trial):
+    trial = make_trial(SHORT)
+    metrics = trial.run()
+    assert metrics.injected_ml == pytest.approx(8.0)
+    assert metrics.liquid_suctioned_pct > 60.0, metrics.as_dict()
+    assert metrics.executions >= 1 and metrics.time_to_react_s is not None
+    assert metrics.max_penetration_mm <= 2.0
+    fluid = trial.field.fluid
+    # Suction volume accounting: what was injected is in the cavity or was suctioned.
+    assert fluid.injected_ml == pytest.approx(fluid.present_ml + fluid.removed_ml, rel=1e-6)
+    assert metrics.removed_ml == pytest.approx(fluid.removed_ml)
+
+
+def test_nothing_moves_the_arm_without_an_approval(make_trial):
+    seen = []
+
+    def veto(proposal):
+        seen.append(proposal.id)
+        return Decision.VETO
+
+    trial = make_trial(dataclasses.replace(SHORT, max_duration_s=3.0), hook=veto)
+    start = trial.arm.measured_js().copy()
+    trial.run()
+    assert seen, "a trajectory should have been proposed"
+    assert len(seen) == len(set(seen))  # a new proposal after each veto
+    np.testing.assert_allclose(trial.arm.measured_js(), start, atol=1e-9)
+    assert trial.metrics.executions == 0 and trial.metrics.removed_ml == 0.0
+
+
+def test_waiting_keeps_the_proposal_open_and_the_arm_still(make_trial):
+    trial = make_trial(dataclasses.replace(SHORT, max_duration_s=2.0),
+                       hook=lambda proposal: Decision.WAIT)
+    start = trial.arm.measured_js().copy()
+    while not trial.done:
+        trial.tick()
+    assert trial.phase == "done" and trial.metrics.ready_s is not None
+    np.testing.assert_allclose(trial.arm.measured_js(), start, atol=1e-9)
+
+
+def test_abort_holds_the_arm_within_one_tick(make_trial):
+    trial = make_trial(dataclasses.replace(SHORT, max_duration_s=6.0))
+    while trial.phase != "executing":
+        trial.tick()
+    for _ in range(20):
+        trial.tick()
+    trial.abort()
+    held = trial.arm.measured_js().copy()
+    for _ in range(50):
+        trial.tick()
+        if trial.phase == "executing":  # a later proposal, approved again: stop looking
+            break
+        np.testing.assert_allclose(trial.arm.measured_js(), held, atol=1e-9)
+    assert trial.metrics.aborted
+
+
+def test_the_tool_mask_covers_the_drawn_tool(make_trial):
+    trial = make_trial(dataclasses.replace(SHORT, max_duration_s=1.0))
+    trial.run()
+    frame = trial.last_frame
+    assert frame.tool_mask.any()
+    predicted = trial.tool_ignore_mask()
+    covered = (predicted & frame.tool_mask).sum() / frame.tool_mask.sum()
+    assert covered > 0.95
+
+
+def test_bad_trial_configs():
+    with pytest.raises(ValueError, match="mode"):
+        TrialConfig(mode="fast")
+    with pytest.raises(ValueError, match="depth"):
+        TrialConfig(depth="lidar")
