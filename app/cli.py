@@ -153,7 +153,7 @@ def cmd_bench_detect(args: argparse.Namespace) -> int:
     if args.frames < 2:
         raise InputError(f"--frames must be at least 2, got {args.frames}")
     config = PipelineConfig.paper() if args.preset == "paper" else PipelineConfig()
-    with Progress("bench detect", len(DETECTION_SCENES) * len(flows)) as bar:
+    with Progress("bench detect", len(DETECTION_SCENES) * len(flows), unit="runs") as bar:
         result = run_detection_benchmark(flows, config, frames=args.frames,
                                          on_step=lambda _: bar.advance())
     print(f"Detection IoU, {result['frames']} frames a scene at 640x480, preset {args.preset}, "
@@ -174,7 +174,8 @@ def cmd_bench_suction(args: argparse.Namespace) -> int:
     if args.trials < 1:
         raise InputError(f"--trials must be at least 1, got {args.trials}")
     modes = ["paper", "closed-loop"] if args.mode == "both" else [args.mode]
-    with Progress("bench suction", args.trials * len(modes) * len(INJECTIONS)) as bar:
+    with Progress("bench suction", args.trials * len(modes) * len(INJECTIONS),
+                  unit="trials") as bar:
         result = run_suction_benchmark(args.trials, modes,
                                        on_trial=lambda *_: bar.advance())
     print(f"Suction trials in the simulated cavity, {args.trials} a point and mode, "
@@ -253,7 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
         "(the paper's Table I)")
     bench_suction.add_argument("--trials", type=int, default=10, help="trials a point and mode")
     bench_suction.add_argument("--mode", choices=("paper", "closed-loop", "both"),
-                               default="both")
+                               default="paper",
+                               help="the paper's single trajectory (default; 10 trials a point "
+                               "take about 6 minutes), ClearField's closed loop, or both")
     bench_suction.add_argument("--json", action="store_true", help="end with one JSON line")
     bench_suction.set_defaults(func=cmd_bench_suction)
     return parser

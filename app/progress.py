@@ -10,8 +10,9 @@ from typing import TextIO
 class Progress:
     """`with Progress("detect", total) as bar: ... bar.advance()`; total 0 means unknown."""
 
-    def __init__(self, label: str, total: int = 0, stream: TextIO | None = None) -> None:
-        self.label, self.total, self.done = label, total, 0
+    def __init__(self, label: str, total: int = 0, stream: TextIO | None = None,
+                 unit: str = "frames") -> None:
+        self.label, self.total, self.done, self.unit = label, total, 0, unit
         self.stream = stream or sys.stderr
         self._tty = getattr(self.stream, "isatty", lambda: False)()
         self._start = self._last = time.perf_counter()
@@ -28,9 +29,9 @@ class Progress:
         if self.total:
             frac = min(self.done / self.total, 1.0)
             bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-            text = f"{self.label} [{bar}] {self.done}/{self.total} {rate:.0f} frames/s"
+            text = f"{self.label} [{bar}] {self.done}/{self.total} {rate:.1f} {self.unit}/s"
         else:
-            text = f"{self.label} {self.done} frames {rate:.0f} frames/s"
+            text = f"{self.label} {self.done} {self.unit} {rate:.1f} {self.unit}/s"
         self.stream.write(("\r" if self._tty else "") + text + ("" if self._tty else "\n"))
         self.stream.flush()
 

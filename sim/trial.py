@@ -18,13 +18,17 @@ import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import pybullet
 
 from core import Pipeline, PipelineConfig
+from core.age import pick_points
 from core.control import ControlParams, TrajectoryController
 from core.geometry import CameraModel, lift_path, stereo_depth
 from core.masking import shaft_silhouette
+from core.planner import plan_path
+from core.residual import residual_blood
 from sim.field import SurgicalField
 from sim.fluid import Sink
 from sim.psm import SimPSM
@@ -85,6 +89,7 @@ class TrialConfig:
     settle_s: float = 3.0  # after the injection and the arm are done, before the end
     max_duration_s: float = 120.0
     veto_cooldown_s: float = 1.0
+    revisit_after_s: float = 1.0  # closed loop: nothing ready this long, plan on residual blood
     render_always: bool = False  # keep taking frames when nothing reads them (a live view)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
 
@@ -202,6 +207,11 @@ class Trial:
         self._resting = False
         self._removed_at_execution: list[float] = []
         self._move_tip_to(np.asarray(cfg.start_world_mm))
+        # The view before the bleeding, for the closed loop's residual blood (core.residual).
+        rcm = np.asarray(cfg.rcm_world_mm, float)
+        self._clean_view = self.field.capture(
+            shafts_mm=[(rcm, self.tip_world_mm(), SHAFT_RADIUS_MM)]).image
+        self._clean_view_small: np.ndarray | None = None
 
     # -- geometry -------------------------------------------------------------------------
     def _workspace(self) -> tuple[np.ndarray, np.ndarray]:
@@ -299,12 +309,43 @@ class Trial:
             self.metrics.first_blood_s = self.time_s
         if self.phase == "holding":
             return  # the paper's trial detects no more once it has executed
-        result = self.pipeline.step(frame.image, ignore=self.tool_ignore_mask())
+        ignore = self.tool_ignore_mask()
+        result = self.pipeline.step(frame.image, ignore=ignore)
         self.last_result = result
-        if self.phase == "detecting" and result.ready and self.time_s >= self._veto_until:
-            self._propose(result, frame)
+        if self.phase != "detecting" or self.time_s < self._veto_until:
+            return
+        if result.ready:
+            self._propose(result.trajectory, frame)
+        elif self.config.mode == "closed-loop" and self.metrics.executions and \
+                self.time_s - (self.metrics.execute_end_s or 0.0) >= self.config.revisit_after_s:
+            self._propose_residual(result, frame, ignore)
 
-    def _propose(self, result, frame) -> None:
+    def _propose_residual(self, result, frame, ignore: np.ndarray) -> None:
+        """Closed loop, beyond the paper: once nothing flows, plan over the blood that was
+        seen flowing and still covers the tissue (core.residual)."""
+        h, w = result.age.shape
+        small = cv2.resize(frame.image, (w, h), interpolation=cv2.INTER_AREA)
+        hidden = cv2.resize(ignore.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
+        region = residual_blood(result.age, small, self._clean_small(w, h), hidden)
+        if region is None:
+            return
+        points = pick_points(result.age, region, self.config.pipeline.age)
+        if points is None:
+            return
+        path = plan_path(region, *points, self.config.pipeline.planner)
+        if len(path) < 2:
+            return
+        H, W = frame.image.shape[:2]
+        trajectory = np.floor((path + 0.5) * np.array([H / h, W / w])).astype(np.int64)
+        self._propose(np.clip(trajectory, 0, [H - 1, W - 1]), frame)
+
+    def _clean_small(self, w: int, h: int) -> np.ndarray:
+        if self._clean_view_small is None or self._clean_view_small.shape[:2] != (h, w):
+            self._clean_view_small = cv2.resize(self._clean_view, (w, h),
+                                                interpolation=cv2.INTER_AREA)
+        return self._clean_view_small
+
+    def _propose(self, trajectory_px: np.ndarray, frame) -> None:
         cfg = self.config
         if cfg.depth == "stereo":
             right = self.field.capture(right=True, shafts_mm=[
@@ -313,7 +354,7 @@ class Trial:
                                  self.field.endoscope.baseline_mm)
         else:
             depth = frame.depth_mm
-        points_mm, _ = lift_path(result.trajectory, depth, self.camera, 20.0, 200.0)
+        points_mm, _ = lift_path(trajectory_px, depth, self.camera, 20.0, 200.0)
         if len(points_mm) == 0:
             return
         camera_h = np.c_[points_mm / 1000.0, np.ones(len(points_mm))]
@@ -325,7 +366,7 @@ class Trial:
                                                & (waypoints_base <= high), axis=1)]
         if len(waypoints_base) < 2:
             return
-        self.proposal = Proposal(next(self._ids), self.time_s, result.trajectory.copy(),
+        self.proposal = Proposal(next(self._ids), self.time_s, trajectory_px.copy(),
                                  waypoints_base, self._base_m_to_world_mm(waypoints_base))
         if self.metrics.ready_s is None:
             self.metrics.ready_s = self.time_s
@@ -380,32 +421,36 @@ class Trial:
             self.arm.hold()
 
     def _should_end(self) -> bool:
+        """The experimenter's rule. Closed loop: once the injection is over, stop when the
+        cavity holds under 1 % of what was injected (clear), or when the loop has stalled.
+        Otherwise: stop `settle_s` after the injection and the arm are both done."""
         cfg = self.config
         if self.time_s >= cfg.max_duration_s:
             return True
-        injecting = self.field.fluid.injected_ml < cfg.injected_ml - 1e-9
-        busy = self.phase in ("executing", "proposed")
-        if injecting or busy:
+        if self.field.fluid.injected_ml < cfg.injected_ml - 1e-9:
             self._idle_since = None
             return False
-        if self.config.mode == "closed-loop" and self.field.fluid.present_ml > 0.01 * \
-                cfg.injected_ml and (self.last_result is None or self.last_result.mask.any()) \
-                and not self._stalled():
-            self._idle_since = None  # blood remains and is still seen: keep going
+        if cfg.mode == "closed-loop" and (
+                self.field.fluid.present_ml < 0.01 * cfg.injected_ml or self._stalled()):
+            return True
+        if self.phase in ("executing", "proposed") or self._resting:
+            self._idle_since = None
             return False
         if self._idle_since is None:
             self._idle_since = self.time_s
         return self.time_s - self._idle_since >= cfg.settle_s
 
     def _stalled(self) -> bool:
-        """Closed loop: the last three executions together removed under 1 % of the
+        """Closed loop: the last five executions together removed under 0.25 % of the
         injected volume; what is left is out of the detector's or the tool's reach."""
         history = self._removed_at_execution
-        if len(history) < 4:
+        if len(history) < 6:
             return False
-        return history[-1] - history[-4] < 0.01 * self.config.injected_ml
+        return history[-1] - history[-6] < 0.0025 * self.config.injected_ml
 
     def _end(self) -> None:
+        if self.controller is not None and self.controller.running:
+            self.controller.abort()  # the experiment is over: the arm stops where it is
         self.arm.hold()
         self.metrics.end_s = self.time_s
         self.phase = "done"

@@ -75,7 +75,7 @@ def test_eval_on_a_subset_of_annotated_frames(clip_dir, tmp_path, capsys):
 def errors(args, capsys):
     code, out, err = run(args, capsys)
     assert code == 2 and "Traceback" not in err
-    lines = [line for line in err.strip().splitlines() if "frames/s" not in line]  # progress
+    lines = [line for line in err.strip().splitlines() if "/s" not in line]  # progress bars
     assert len(lines) == 1 and lines[0].startswith("clearfield: error:")
     return lines[0]
 
