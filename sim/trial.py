@@ -89,6 +89,7 @@ class TrialConfig:
     settle_s: float = 3.0  # after the injection and the arm are done, before the end
     max_duration_s: float = 120.0
     veto_cooldown_s: float = 1.0
+    stall_s: float = 15.0  # closed loop: give up after this long without progress
     revisit_after_s: float = 1.0  # closed loop: nothing ready this long, plan on residual blood
     render_always: bool = False  # keep taking frames when nothing reads them (a live view)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
@@ -205,7 +206,7 @@ class Trial:
         self._veto_until = 0.0
         self._idle_since: float | None = None
         self._resting = False
-        self._removed_at_execution: list[float] = []
+        self._progress_ml, self._progress_s = 0.0, 0.0
         self._move_tip_to(np.asarray(cfg.start_world_mm))
         # The view before the bleeding, for the closed loop's residual blood (core.residual).
         rcm = np.asarray(cfg.rcm_world_mm, float)
@@ -384,7 +385,6 @@ class Trial:
                 return
             self.phase = "executing"
             self.metrics.executions += 1
-            self._removed_at_execution.append(self.field.fluid.removed_ml)
             if self.metrics.execute_start_s is None:
                 self.metrics.execute_start_s = self.time_s
         elif decision is Decision.VETO:
@@ -441,12 +441,12 @@ class Trial:
         return self.time_s - self._idle_since >= cfg.settle_s
 
     def _stalled(self) -> bool:
-        """Closed loop: the last five executions together removed under 0.25 % of the
-        injected volume; what is left is out of the detector's or the tool's reach."""
-        history = self._removed_at_execution
-        if len(history) < 6:
-            return False
-        return history[-1] - history[-6] < 0.0025 * self.config.injected_ml
+        """Closed loop: `stall_s` have passed without the suction removing another 0.25 % of
+        the injected volume; what is left is out of the detector's or the tool's reach."""
+        removed = self.field.fluid.removed_ml
+        if removed - self._progress_ml >= 0.0025 * self.config.injected_ml:
+            self._progress_ml, self._progress_s = removed, self.time_s
+        return self.time_s - self._progress_s > self.config.stall_s
 
     def _end(self) -> None:
         if self.controller is not None and self.controller.running:
