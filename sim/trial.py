@@ -83,7 +83,8 @@ class TrialConfig:
     depth: str = "exact"  # "exact" (the simulator's) or "stereo" (OpenCV SGBM)
     calibration_error_deg: float = 0.0  # deliberate error in T_base_camera, for robustness
     calibration_error_mm: float = 0.0
-    probe_depth_mm: float | None = None  # None: the paper's 5 mm (paper), 1.5 mm (closed loop)
+    probe_depth_mm: float | None = None  # None: the paper's 5 mm (paper), none (closed loop)
+    clearance_mm: float = 0.5  # closed loop: goals this far above the tissue seen before
     tool_margin_px: float = 8.0  # widening of the projected tool mask
     rest_depth_mm: float = 2.0  # after a trajectory the tip rests this deep at its end
     settle_s: float = 3.0  # after the injection and the arm are done, before the end
@@ -189,7 +190,7 @@ class Trial:
                                               cfg.height)
         self.pipeline = Pipeline(cfg.pipeline)
         probe = cfg.probe_depth_mm
-        probe = (5.0 if cfg.mode == "paper" else 1.5) if probe is None else probe
+        probe = (5.0 if cfg.mode == "paper" else 0.0) if probe is None else probe
         self.control_params = ControlParams(
             probe=probe > 0, probe_depth_m=max(probe, 1e-6) / 1000.0,
             workspace_min_m=self._workspace()[0], workspace_max_m=self._workspace()[1])
@@ -210,8 +211,10 @@ class Trial:
         self._move_tip_to(np.asarray(cfg.start_world_mm))
         # The view before the bleeding, for the closed loop's residual blood (core.residual).
         rcm = np.asarray(cfg.rcm_world_mm, float)
-        self._clean_view = self.field.capture(
-            shafts_mm=[(rcm, self.tip_world_mm(), SHAFT_RADIUS_MM)]).image
+        clean = self.field.capture(shafts_mm=[(rcm, self.tip_world_mm(), SHAFT_RADIUS_MM)])
+        self._clean_view = clean.image
+        # Depth of the bare tissue (the simulator's; a real system: stereo before the bleed).
+        self._clean_depth = self.field.endoscope.left.depth_mm
         self._clean_view_small: np.ndarray | None = None
 
     # -- geometry -------------------------------------------------------------------------
@@ -315,11 +318,17 @@ class Trial:
         self.last_result = result
         if self.phase != "detecting" or self.time_s < self._veto_until:
             return
-        if result.ready:
-            self._propose(result.trajectory, frame)
-        elif self.config.mode == "closed-loop" and self.metrics.executions and \
-                self.time_s - (self.metrics.execute_end_s or 0.0) >= self.config.revisit_after_s:
+        after_first = self.config.mode == "closed-loop" and self.metrics.executions > 0
+        if after_first and self.time_s - (self.metrics.execute_end_s or 0.0) >= \
+                self.config.revisit_after_s:
+            # The closed loop plans over all the blood still lying there (flowing or not),
+            # falling back to the flowing region's own trajectory.
             self._propose_residual(result, frame, ignore)
+        if self.phase == "detecting" and result.ready and not after_first:
+            self._propose(result.trajectory, frame)
+        elif self.phase == "detecting" and result.ready and after_first and \
+                self.time_s - (self.metrics.execute_end_s or 0.0) >= self.config.revisit_after_s:
+            self._propose(result.trajectory, frame)
 
     def _propose_residual(self, result, frame, ignore: np.ndarray) -> None:
         """Closed loop, beyond the paper: once nothing flows, plan over the blood that was
@@ -355,6 +364,11 @@ class Trial:
                                  self.field.endoscope.baseline_mm)
         else:
             depth = frame.depth_mm
+        if cfg.mode == "closed-loop":
+            # Beyond the paper: the scope saw the tissue before blood covered it, so the
+            # closed loop sends the tip down through the blood to just above that tissue
+            # (clearance_mm), instead of skimming the surface it sees now.
+            depth = self._clean_depth - cfg.clearance_mm
         points_mm, _ = lift_path(trajectory_px, depth, self.camera, 20.0, 200.0)
         if len(points_mm) == 0:
             return
