@@ -5,6 +5,7 @@ speed  - ms per frame per stage and for Pipeline.step at three input sizes, ever
 sim    - ms per fluid step and per 640x480 render of the simulated field, per scene.
 detect - mean and median IoU per scene, backend and preset, pipeline against the
          threshold-only baseline, on the six simulated detection scenes; box plots.
+ablation - the default config's departures from the paper, one at a time (clips, seed 5).
 suction- the paper's Table I: ten suction trials at each of the cavity's injection points.
 Results also go to bench-out/<name>.json.
 """
@@ -16,21 +17,21 @@ import json
 import sys
 from pathlib import Path
 
-from bench import detect, sim, speed, suction
+from bench import ablation, detect, sim, speed, suction
 from bench.machine import describe
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("which", nargs="?", choices=("speed", "sim", "detect", "suction", "all"),
-                        default="all")
+    parser.add_argument("which", nargs="?", default="all",
+                        choices=("speed", "sim", "detect", "ablation", "suction", "all"))
     parser.add_argument("--out", type=Path, default=Path("bench-out"))
     args = parser.parse_args()
     print(f"machine: {describe()}\n")
     args.out.mkdir(parents=True, exist_ok=True)
     for name, module in (("speed", speed), ("sim", sim), ("detect", detect),
-                         ("suction", suction)):
+                         ("ablation", ablation), ("suction", suction)):
         if args.which in (name, "all"):
             results = module.run(args.out)
             (args.out / f"{name}.json").write_text(json.dumps(results, indent=1))

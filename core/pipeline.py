@@ -47,13 +47,12 @@ class PipelineConfig:
     """Everything Algorithm 1 needs.
 
     `PipelineConfig.paper()` is the paper's Sec. IV-A setup. The defaults depart from
-    it in three places, each measured on the procedural clips (sim.clips, seed 5,
-    mean IoU over 4 scenes x 61 frames at 640x480, DIS flow at 1/4 resolution;
-    `python -m bench detect` reports the benchmark seed):
-        paper settings (gamma_o 0.45, DIS preset, no texture gate) ........ 0.04
-        + DIS at the working resolution itself (finest_scale 0, stride 4) . 0.33
-        + gamma_o 0.2 (px/frame at 1/4 resolution) ........................ 0.36
-        + texture gate min_texture 4e-4 ................................... 0.58
+    it in three places, each measured on the procedural clips (`python -m bench ablation`:
+    sim.clips seed 5, mean IoU over 4 scenes x 61 frames at 640x480, DIS at 1/4):
+        paper settings (gamma_o 0.45, DIS preset, no texture gate) ........ 0.041
+        + DIS at the working resolution itself (finest_scale 0, stride 4) . 0.262
+        + gamma_o 0.2 (px/frame at 1/4 resolution) ........................ 0.365
+        + texture gate min_texture 4e-4 ................................... 0.582
     The working resolution stays the paper's 1/4: at 1/2 the planner alone costs more
     than the 10 ms a frame that 100 frames/s allows, for no better IoU.
     """
