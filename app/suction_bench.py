@@ -40,8 +40,7 @@ def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfi
         for injection in injections:
             runs = []
             for seed in range(trials):
-                config = TrialConfig(**{**base.__dict__, "injection": injection, "mode": mode,
-                                        "seed": seed})
+                config = dataclasses.replace(base, injection=injection, mode=mode, seed=seed)
                 with Trial(config) as trial:
                     metrics = trial.run().as_dict()
                 metrics.update(injection=injection, mode=mode, seed=seed)

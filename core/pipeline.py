@@ -241,16 +241,19 @@ class Pipeline:
                               interpolation=cv2.INTER_NEAREST).view(bool)
         if path is None:
             path = np.zeros((0, 2), np.int64)
-        trajectory = self._to_input(path)
-        ready = bool(trajectory_ready(path, self.config.planner)) if len(path) else False
+        trajectory = self.to_input_pixels(path)
+        ready = trajectory_ready(path, self.config.planner)
         start = tuple(int(v) for v in trajectory[0]) if len(trajectory) else None
         end = tuple(int(v) for v in trajectory[-1]) if len(trajectory) else None
         return FrameResult(probability=prob, detections=z, region=region, mask=mask,
                            age=self._age.copy(), start=start, end=end, trajectory=trajectory,
                            ready=ready, timings_ms=timings)
 
-    def _to_input(self, pixels: np.ndarray) -> np.ndarray:
-        """Working-resolution (row, col) pixels to the input pixels at their centres."""
+    def to_input_pixels(self, pixels: np.ndarray) -> np.ndarray:
+        """(N, 2) working-resolution (row, col) pixels to the input pixels at their centres
+        (int64, clipped to the frame); for paths planned on this pipeline's grid elsewhere."""
+        if self._work_shape is None:
+            raise ValueError("no frame yet: the working resolution is set by the first frame")
         (h, w), (big_h, big_w) = self._work_shape, self._input_shape
         scale = np.array([big_h / h, big_w / w])
         limit = np.array([big_h - 1, big_w - 1])

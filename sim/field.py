@@ -7,6 +7,7 @@ takes pictures (`capture`); `next_frame` does one camera period of both.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -73,7 +74,7 @@ class SurgicalField:
         self.terrain_mm = build_terrain(self.scene, seed)
         cell = self.scene.cell_mm
         params = fluid_params or FluidParams()
-        params = FluidParams(**{**params.__dict__, "cell_mm": cell})
+        params = dataclasses.replace(params, cell_mm=cell)
         source = Source(cell=(int(inj.xy_mm[1] / cell), int(inj.xy_mm[0] / cell)),
                         rate_ml_s=inj.rate_ml_s if injection_rate_ml_s is None
                         else injection_rate_ml_s,

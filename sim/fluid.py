@@ -244,6 +244,10 @@ class FluidSim:
         """(H, W) float64 blood depth (mm), >= 0; a copy."""
         return self._depth.copy()
 
+    def depth_at(self, row: int, col: int) -> float:
+        """Blood depth (mm) of one cell, without copying the grid."""
+        return float(self._depth[row, col])
+
     @property
     def terrain_mm(self) -> np.ndarray:
         """(H, W) float64 tissue height (mm); a copy."""

@@ -25,7 +25,7 @@ import pybullet
 from core import Pipeline, PipelineConfig
 from core.age import pick_points
 from core.control import ControlParams, TrajectoryController
-from core.geometry import CameraModel, lift_path, stereo_depth
+from core.geometry import CameraModel, apply, invert, lift_path, perturb, stereo_depth
 from core.masking import shaft_silhouette
 from core.planner import plan_path
 from core.residual import residual_blood
@@ -171,6 +171,7 @@ class Trial:
                                    injection_rate_ml_s=cfg.injection_rate_ml_s)
         self.client = pybullet.connect(pybullet.DIRECT)
         self.T_world_base_m = _T_world_base_m(cfg.rcm_world_mm)
+        self.T_base_world_m = invert(self.T_world_base_m)
         self.arm = SimPSM(self.client, self.T_world_base_m)
         self.arm.enable()
         self.arm.home()
@@ -178,22 +179,22 @@ class Trial:
         # the deliberate error if asked (the arm is driven with it; truth stays exact).
         T_world_camera_m = self.field.endoscope.left.camera.T_world_camera.copy()
         T_world_camera_m[:3, 3] /= 1000.0
-        T_base_camera = np.linalg.inv(self.T_world_base_m) @ T_world_camera_m
+        T_base_camera = self.T_base_world_m @ T_world_camera_m
         if cfg.calibration_error_deg or cfg.calibration_error_mm:
-            from core.geometry import perturb
-
             rng = np.random.default_rng([cfg.seed, 53])
             T_base_camera = perturb(T_base_camera, cfg.calibration_error_deg,
                                     cfg.calibration_error_mm, rng, length_unit="m")
         self.T_base_camera_m = T_base_camera
+        self._T_camera_base_m = invert(T_base_camera)
         self.camera = CameraModel.from_matrix(self.field.endoscope.intrinsics.K, cfg.width,
                                               cfg.height)
         self.pipeline = Pipeline(cfg.pipeline)
         probe = cfg.probe_depth_mm
         probe = (5.0 if cfg.mode == "paper" else 0.0) if probe is None else probe
+        workspace_min_m, workspace_max_m = self._workspace()
         self.control_params = ControlParams(
             probe=probe > 0, probe_depth_m=max(probe, 1e-6) / 1000.0,
-            workspace_min_m=self._workspace()[0], workspace_max_m=self._workspace()[1])
+            workspace_min_m=workspace_min_m, workspace_max_m=workspace_max_m)
         self.controller: TrajectoryController | None = None
         self.metrics = TrialMetrics()
         self.time_s = 0.0
@@ -203,7 +204,6 @@ class Trial:
         self.last_frame = None
         self._ids = itertools.count(1)
         self._next_frame_s = 1.0 / self.field.fps
-        self._quiet_since: float | None = None
         self._veto_until = 0.0
         self._idle_since: float | None = None
         self._resting = False
@@ -225,30 +225,27 @@ class Trial:
         wall = 6.0
         corners = np.array([[x, y, z] for x in (wall, size_x - wall)
                             for y in (wall, size_y - wall) for z in (-60.0, 10.0)]) / 1000.0
-        base = (np.linalg.inv(self.T_world_base_m) @ np.c_[corners, np.ones(8)].T).T[:, :3]
+        base = apply(self.T_base_world_m, corners)
         return base.min(axis=0), base.max(axis=0)
 
     def _world_mm_to_base_m(self, points_mm: np.ndarray) -> np.ndarray:
-        p = np.c_[np.asarray(points_mm, float).reshape(-1, 3) / 1000.0, np.ones(len(points_mm))]
-        return (np.linalg.inv(self.T_world_base_m) @ p.T).T[:, :3]
+        return apply(self.T_base_world_m, np.asarray(points_mm, float) / 1000.0)
 
     def _base_m_to_world_mm(self, points_m: np.ndarray) -> np.ndarray:
-        p = np.c_[np.asarray(points_m, float).reshape(-1, 3), np.ones(len(points_m))]
-        return 1000.0 * (self.T_world_base_m @ p.T).T[:, :3]
+        return 1000.0 * apply(self.T_world_base_m, np.asarray(points_m, float))
 
     def _move_tip_to(self, world_mm: np.ndarray) -> None:
-        self.arm.servo_cp(self._world_mm_to_base_m(world_mm[None])[0])
+        self.arm.servo_cp(self._world_mm_to_base_m(world_mm))
         for _ in range(3):
             self.arm.tick(TICK_S)
 
     def tip_world_mm(self) -> np.ndarray:
-        return self._base_m_to_world_mm(self.arm.measured_cp()[:3, 3][None])[0]
+        return self._base_m_to_world_mm(self.arm.measured_cp()[:3, 3])
 
     def tool_ignore_mask(self) -> np.ndarray:
         """The tool's silhouette from the measured kinematics and the (believed) calibration."""
-        T_camera_base = np.linalg.inv(self.T_base_camera_m)
-        tip = self.arm.measured_cp()[:3, 3]
-        ends = (T_camera_base @ np.array([[0, 0, 0, 1.0], [*tip, 1.0]]).T).T[:, :3] * 1000.0
+        rcm_and_tip = np.stack([np.zeros(3), self.arm.measured_cp()[:3, 3]])
+        ends = 1000.0 * apply(self._T_camera_base_m, rcm_and_tip)
         return shaft_silhouette(ends[0], ends[1], SHAFT_RADIUS_MM, self.camera.K,
                                 (self.config.height, self.config.width),
                                 self.config.tool_margin_px)
@@ -293,7 +290,7 @@ class Trial:
             return []
         tip_height = -tip_mm[2]
         terrain = self.field.terrain_mm[row, col]
-        surface = terrain + self.field.fluid.depth_mm[row, col]
+        surface = terrain + self.field.fluid.depth_at(row, col)
         if tip_height < terrain:
             self.metrics.max_penetration_mm = max(self.metrics.max_penetration_mm,
                                                   terrain - tip_height)
@@ -318,16 +315,14 @@ class Trial:
         self.last_result = result
         if self.phase != "detecting" or self.time_s < self._veto_until:
             return
-        after_first = self.config.mode == "closed-loop" and self.metrics.executions > 0
-        if after_first and self.time_s - (self.metrics.execute_end_s or 0.0) >= \
-                self.config.revisit_after_s:
-            # The closed loop plans over all the blood still lying there (flowing or not),
-            # falling back to the flowing region's own trajectory.
+        if self.config.mode == "closed-loop" and self.metrics.executions > 0:
+            # After its first trajectory the closed loop waits revisit_after_s, then plans
+            # over all the blood still lying there (flowing or not), falling back to the
+            # flowing region's own trajectory.
+            if self.time_s - (self.metrics.execute_end_s or 0.0) < self.config.revisit_after_s:
+                return
             self._propose_residual(result, frame, ignore)
-        if self.phase == "detecting" and result.ready and not after_first:
-            self._propose(result.trajectory, frame)
-        elif self.phase == "detecting" and result.ready and after_first and \
-                self.time_s - (self.metrics.execute_end_s or 0.0) >= self.config.revisit_after_s:
+        if self.phase == "detecting" and result.ready:
             self._propose(result.trajectory, frame)
 
     def _propose_residual(self, result, frame, ignore: np.ndarray) -> None:
@@ -345,9 +340,7 @@ class Trial:
         path = plan_path(region, *points, self.config.pipeline.planner)
         if len(path) < 2:
             return
-        H, W = frame.image.shape[:2]
-        trajectory = np.floor((path + 0.5) * np.array([H / h, W / w])).astype(np.int64)
-        self._propose(np.clip(trajectory, 0, [H - 1, W - 1]), frame)
+        self._propose(self.pipeline.to_input_pixels(path), frame)
 
     def _clean_small(self, w: int, h: int) -> np.ndarray:
         if self._clean_view_small is None or self._clean_view_small.shape[:2] != (h, w):
@@ -372,8 +365,7 @@ class Trial:
         points_mm, _ = lift_path(trajectory_px, depth, self.camera, 20.0, 200.0)
         if len(points_mm) == 0:
             return
-        camera_h = np.c_[points_mm / 1000.0, np.ones(len(points_mm))]
-        waypoints_base = (self.T_base_camera_m @ camera_h.T).T[:, :3]
+        waypoints_base = apply(self.T_base_camera_m, points_mm / 1000.0)
         # Goals outside the workspace box (on the cavity's walls) are dropped like invalid
         # depth, so the rest of the path can still be executed; the controller checks again.
         low, high = self.control_params.workspace_min_m, self.control_params.workspace_max_m
