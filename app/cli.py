@@ -259,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
                                "take about 6 minutes), ClearField's closed loop, or both")
     bench_suction.add_argument("--json", action="store_true", help="end with one JSON line")
     bench_suction.set_defaults(func=cmd_bench_suction)
+    from app.serve import add_parser as add_serve
+    add_serve(commands)
     return parser
 
 

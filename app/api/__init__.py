@@ -1,0 +1,1 @@
+"""The REST API and the live channel, one router module per resource."""

@@ -1,0 +1,112 @@
+"""The REST routes: thin; the work is in app.supervisor and app.workflow."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException, Request, Response, status
+
+from app.api.deps import COOKIE, Actor, Reader, SupervisorDep, Writer, get_settings
+from app.api.schemas import AbortResult, Decided, Health, TrialCreate, TrialCreated, VetoBody
+from app.supervisor import TrialRequest, TrialRequestError
+from app.workflow import Conflict, NotFound
+
+__all__ = ["router"]
+
+router = APIRouter(prefix="/api")
+
+
+@router.get("/health", response_model=Health, tags=["status"])
+def health() -> Health:
+    return Health()
+
+
+@router.post("/session", dependencies=[Writer], tags=["status"])
+def open_session(request: Request, response: Response) -> dict:
+    """Trade the bearer token for an HttpOnly, SameSite=Strict session cookie, which the
+    dashboard's video feed and live channel (read-only) present instead."""
+    response.set_cookie(COOKIE, get_settings(request).session_value, httponly=True,
+                        samesite="strict", path="/")
+    return {"ok": True}
+
+
+@router.get("/state", dependencies=[Reader], tags=["status"])
+def state(supervisor: SupervisorDep) -> dict:
+    """The phase, the open proposal, the arm and the live figures."""
+    return supervisor.state()
+
+
+@router.get("/events", dependencies=[Reader], tags=["status"])
+def events(supervisor: SupervisorDep, after: int = 0, limit: int = 500) -> list[dict]:
+    """The audit log, newest last."""
+    return supervisor.store.events(after=after, limit=max(1, min(limit, 5000)))
+
+
+@router.post("/trials", status_code=status.HTTP_201_CREATED, response_model=TrialCreated,
+             dependencies=[Writer], tags=["trials"])
+def create_trial(body: TrialCreate, supervisor: SupervisorDep) -> TrialCreated:
+    """Start a trial; it replaces the running one."""
+    request = TrialRequest(**body.model_dump())
+    try:
+        return TrialCreated(id=supervisor.start_trial(request))
+    except TrialRequestError as error:
+        raise HTTPException(422, str(error)) from None
+
+
+@router.get("/trials", dependencies=[Reader], tags=["trials"])
+def list_trials(supervisor: SupervisorDep) -> list[dict]:
+    return supervisor.trials()
+
+
+@router.get("/trials/{trial_id}", dependencies=[Reader], tags=["trials"])
+def get_trial(trial_id: str, supervisor: SupervisorDep) -> dict:
+    found = supervisor.trial_status(trial_id)
+    if found is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no trial {trial_id!r}")
+    return found
+
+
+@router.get("/proposals/current", dependencies=[Reader], tags=["proposals"])
+def current_proposal(supervisor: SupervisorDep) -> dict:
+    found = supervisor.current_proposal()
+    if found is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "no proposal is open")
+    return found
+
+
+@router.get("/proposals/{proposal_id}", dependencies=[Reader], tags=["proposals"])
+def get_proposal(proposal_id: str, supervisor: SupervisorDep) -> dict:
+    found = supervisor.proposal(proposal_id)
+    if found is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no proposal {proposal_id!r}")
+    return found
+
+
+@router.post("/proposals/{proposal_id}/approve", response_model=Decided,
+             dependencies=[Writer], tags=["proposals"])
+def approve(proposal_id: str, supervisor: SupervisorDep, who: Actor) -> Decided:
+    """Execute exactly this proposal. Approving the executing one again changes nothing."""
+    try:
+        record, changed = supervisor.approve(proposal_id, who)
+    except NotFound as error:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(error)) from None
+    except Conflict as error:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(error)) from None
+    return Decided(id=record.id, status=str(record.status), changed=changed)
+
+
+@router.post("/proposals/{proposal_id}/veto", response_model=Decided, dependencies=[Writer],
+             tags=["proposals"])
+def veto(proposal_id: str, supervisor: SupervisorDep, who: Actor,
+         body: VetoBody | None = None) -> Decided:
+    try:
+        record = supervisor.veto(proposal_id, who, body.reason if body else None)
+    except NotFound as error:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(error)) from None
+    except Conflict as error:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(error)) from None
+    return Decided(id=record.id, status=str(record.status), changed=True)
+
+
+@router.post("/abort", response_model=AbortResult, dependencies=[Writer], tags=["control"])
+def abort(supervisor: SupervisorDep, who: Actor) -> AbortResult:
+    """Hold the arm now; a harmless no-op when nothing is executing."""
+    return AbortResult(**supervisor.abort(who))

@@ -1,0 +1,106 @@
+"""`clearfield serve`: the supervision app on the simulated field, in one process.
+
+FastAPI (uvicorn) serves the dashboard and the API, viser the 3D view on its own port,
+and one thread runs the trial loop, paced to real time unless --headless.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+
+from app.settings import TOKEN_ENV, Settings
+
+__all__ = ["add_parser", "serve"]
+
+
+def add_parser(commands) -> None:
+    p = commands.add_parser("serve", help="the supervision app: dashboard, API and 3D view "
+                            "on the simulated field")
+    p.add_argument("--scene", default="cavity", help="the scene (default: cavity)")
+    p.add_argument("--injection", default="top-left", help="where the blood comes from")
+    p.add_argument("--mode", choices=("paper", "closed-loop"), default="closed-loop",
+                   help="paper: one trajectory; closed-loop (default): propose while blood "
+                   "remains")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default: loopback only)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--viser-port", type=int, default=8080, help="the 3D view's port (0: none)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="HOST",
+                   help="a Host header to accept besides the bind address and localhost "
+                   "(repeatable; needed when binding to 0.0.0.0)")
+    p.add_argument("--db", default="clearfield.db", help="the SQLite records")
+    p.add_argument("--headless", action="store_true",
+                   help="no real-time pacing: the simulation runs as fast as it can")
+    p.add_argument("--no-trial", action="store_true", help="start without a trial "
+                   "(POST /api/trials starts one)")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    hosts = tuple(args.allow_host) + (args.host, "127.0.0.1", "localhost") \
+        if args.allow_host else ()
+    settings = Settings(host=args.host, port=args.port, viser_port=args.viser_port,
+                        db_path=args.db, allowed_hosts=hosts, scene=args.scene,
+                        injection=args.injection, mode=args.mode, seed=args.seed,
+                        headless=args.headless, start_trial=not args.no_trial)
+    from app.supervisor import TrialRequest
+    TrialRequest(scene=args.scene, injection=args.injection, mode=args.mode).validate()
+    return serve(settings)
+
+
+def serve(settings: Settings) -> int:
+    """Run until interrupted."""
+    import uvicorn
+
+    from app.frames import FrameHub
+    from app.server import create_app
+    from app.store import Store
+    from app.supervisor import Supervisor
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    hub = FrameHub()
+    view, viser_url, viser_server = None, None, None
+    if settings.viser_port:
+        from app.scene3d import FieldView3D, start_viser
+
+        class _LazyView:  # the view is built from the first trial it sees
+            def __init__(self) -> None:
+                self.view = None
+
+            def reset(self, trial) -> None:
+                if self.view is None:
+                    self.view = FieldView3D(viser_server, trial)
+                else:
+                    self.view.reset(trial)
+
+            def update(self, trial) -> None:
+                if self.view is not None:
+                    self.view.update(trial)
+
+        viser_server = start_viser(settings.host, settings.viser_port)
+        view = _LazyView()
+        viser_url = f"http://HOST:{settings.viser_port}/"
+    supervisor = Supervisor(Store(settings.db_path), hub, settings.expiry_s,
+                            settings.cooldown_s, view=view)
+    app = create_app(settings, supervisor, viser_url=viser_url)
+    source = "from $" + TOKEN_ENV if os.environ.get(TOKEN_ENV) else "generated for this run"
+    print(f"ClearField supervision: open {settings.dashboard_url}\n"
+          f"  (access token {source}; the API takes it as 'Authorization: Bearer <token>')\n"
+          f"  records: {settings.db_path}"
+          + (f"; 3D view on port {settings.viser_port}" if viser_url else ""), flush=True)
+    # Access logs off: nothing logs request headers, and the token is never in a URL path.
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
+                            access_log=False)
+    try:
+        uvicorn.Server(config).run()
+    finally:
+        if viser_server is not None:
+            viser_server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(serve(Settings()))

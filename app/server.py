@@ -1,0 +1,95 @@
+"""The supervision app: `create_app` builds it; `serve` runs it with the simulated field."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.middleware.trustedhost import TrustedHostMiddleware
+
+from app.api import live, routes
+from app.api.deps import Reader
+from app.frames import FrameHub
+from app.settings import Settings
+from app.store import Store
+from app.supervisor import TRIAL_SCENES, Supervisor, TrialRequest
+
+__all__ = ["STATIC_DIR", "create_app"]
+
+STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
+log = logging.getLogger("clearfield.server")
+
+
+def create_app(settings: Settings, supervisor: Supervisor | None = None,
+               viser_url: str | None = None) -> FastAPI:
+    """The FastAPI app around a supervision session.
+
+    Args:
+        settings: where it listens, the token, the database.
+        supervisor: the session (default: a new one on `settings.db_path`); the app starts
+            its loop thread at start-up and stops it at shutdown.
+        viser_url: where the dashboard finds the 3D view (None: no 3D view).
+    """
+    hub = supervisor.hub if supervisor is not None else FrameHub()
+    if supervisor is None:
+        supervisor = Supervisor(Store(settings.db_path), hub, settings.expiry_s,
+                                settings.cooldown_s)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        supervisor.start()
+        if settings.start_trial:
+            supervisor.start_trial(TrialRequest(
+                scene=settings.scene, injection=settings.injection, seed=settings.seed,
+                mode=settings.mode, realtime=not settings.headless))
+        yield
+        supervisor.stop()
+
+    app = FastAPI(title="ClearField supervision", lifespan=lifespan,
+                  description="Approve or veto each suction trajectory before the arm "
+                              "moves; abort at any time. Every endpoint but /api/health "
+                              "and the dashboard's files needs the access token.")
+    app.state.settings, app.state.supervisor, app.state.hub = settings, supervisor, hub
+    app.state.viser_url = viser_url
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.hosts)
+
+    @app.exception_handler(RequestValidationError)
+    async def unreadable(request: Request, error: RequestValidationError) -> JSONResponse:
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'][1:]) or 'body'}: {e['msg']}"
+                             for e in error.errors())
+        return JSONResponse(status_code=422, content={"detail": f"invalid request: {problems}",
+                                                      "errors": _plain(error.errors())})
+
+    app.include_router(routes.router)
+    app.include_router(live.router)
+
+    @app.get("/api/config", dependencies=[Reader], tags=["status"])
+    def config() -> dict:
+        """What the dashboard needs to know: the 3D view's address, the valid choices."""
+        from sim.scenes import get_scene
+        return {"viser_url": app.state.viser_url,
+                "scenes": {s: list(get_scene(s).injections) for s in TRIAL_SCENES},
+                "modes": ["paper", "closed-loop"]}
+
+    @app.get("/", include_in_schema=False)
+    def dashboard() -> FileResponse:
+        return FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-store"})
+
+    if STATIC_DIR.is_dir():
+        app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.exception_handler(HTTPException)
+    async def http_error(request: Request, error: HTTPException) -> JSONResponse:
+        return JSONResponse(status_code=error.status_code, content={"detail": error.detail},
+                            headers=error.headers)
+
+    return app
+
+
+def _plain(errors: list) -> list:
+    return [{k: v for k, v in e.items() if k in ("loc", "msg", "type")} for e in errors]

@@ -1,0 +1,266 @@
+"""The supervision workflow: who may move the arm, and when. Pure: no threads, no clock.
+
+Phases: DETECTING -> PROPOSED -> EXECUTING -> DETECTING (closed loop) or DONE (the paper's
+single execution, or the trial's end). The trial runner (sim.trial) offers each trajectory
+through its execution hook; this module answers that hook with the surgeon's decision:
+
+    Decision.WAIT     nobody has decided yet
+    Decision.APPROVE  the surgeon approved exactly this proposal
+    Decision.VETO     vetoed, expired or replaced: the trial goes back to detecting
+
+Nothing moves the arm without an approval; `auto_approve=True` is the one exception, an
+explicit trial option for the simulated arm. Every method takes `now_s` (the caller's
+clock) and returns the `Event`s it caused, for the audit log; the caller writes them
+before it lets the trial act on the change.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.trial import Decision, Proposal
+
+__all__ = ["Conflict", "Event", "NotFound", "Phase", "ProposalRecord", "ProposalStatus",
+           "Supervision", "WorkflowError"]
+
+
+class Phase(enum.StrEnum):
+    DETECTING = "DETECTING"
+    PROPOSED = "PROPOSED"
+    EXECUTING = "EXECUTING"
+    DONE = "DONE"
+
+
+class ProposalStatus(enum.StrEnum):
+    OPEN = "open"
+    EXECUTING = "executing"  # approved; the arm follows it
+    EXECUTED = "executed"
+    ABORTED = "aborted"
+    VETOED = "vetoed"
+    EXPIRED = "expired"
+    REPLACED = "replaced"
+    DECLINED = "declined"  # the trial could not start it (goals out of reach)
+
+
+class WorkflowError(Exception):
+    """A request the workflow refuses; `str(error)` says why, for a person."""
+
+
+class NotFound(WorkflowError):
+    pass
+
+
+class Conflict(WorkflowError):
+    pass
+
+
+@dataclass(frozen=True)
+class Event:
+    """One line of the audit log."""
+
+    kind: str  # proposal, approve, veto, expire, replace, abort, executed, declined, done
+    time_s: float
+    proposal_id: str | None = None
+    actor: str | None = None
+    detail: dict = field(default_factory=dict)
+
+
+@dataclass
+class ProposalRecord:
+    """A proposal as the surgeon sees it: its paths, its times and what became of it."""
+
+    id: str
+    created_s: float
+    expires_s: float
+    path_px: np.ndarray  # (N, 2) (row, col) input pixels, start to end
+    path_world_mm: np.ndarray  # (M, 3) lifted goals, world frame
+    path_base_m: np.ndarray  # (M, 3) the same goals in the arm's base frame
+    expected_duration_s: float
+    status: ProposalStatus = ProposalStatus.OPEN
+    reason: str | None = None
+    decided_s: float | None = None
+    decided_by: str | None = None
+
+    @property
+    def length_mm(self) -> float:
+        steps = np.diff(self.path_world_mm, axis=0)
+        return float(np.linalg.norm(steps, axis=1).sum())
+
+    def summary(self, now_s: float) -> dict:
+        return {"id": self.id, "status": str(self.status), "reason": self.reason,
+                "created_s": self.created_s, "expires_s": self.expires_s,
+                "age_s": max(0.0, now_s - self.created_s),
+                "waypoints": len(self.path_world_mm), "length_mm": self.length_mm,
+                "expected_duration_s": self.expected_duration_s}
+
+
+def expected_duration_s(path_world_mm: np.ndarray, step_mm: float, rate_hz: float,
+                        probe_mm: float) -> float:
+    """How long the step law needs for a path: its length (plus the probes' travel,
+    down and back at every waypoint) at step_mm per tick."""
+    length = float(np.linalg.norm(np.diff(path_world_mm, axis=0), axis=1).sum())
+    length += 2.0 * probe_mm * len(path_world_mm)
+    return length / (step_mm * rate_hz)
+
+
+class Supervision:
+    """The state machine between the trial's execution hook and the surgeon.
+
+    Args:
+        id_prefix: makes proposal ids unique across trials ("<prefix>.<n>").
+        expiry_s: an open proposal not decided within this long expires.
+        cooldown_s: after a veto (or expiry) no proposal opens for this long.
+        single_execution: the paper's trial executes once, then the workflow is DONE.
+        auto_approve: approve every proposal at once (simulated arm only).
+        probe_mm, step_mm, rate_hz: for a proposal's expected duration.
+    """
+
+    def __init__(self, id_prefix: str, expiry_s: float = 30.0, cooldown_s: float = 2.0,
+                 single_execution: bool = False, auto_approve: bool = False,
+                 probe_mm: float = 0.0, step_mm: float = 0.75, rate_hz: float = 100.0) -> None:
+        if not expiry_s > 0 or cooldown_s < 0:
+            raise ValueError("expiry_s must be positive and cooldown_s non-negative")
+        self.id_prefix = id_prefix
+        self.expiry_s, self.cooldown_s = expiry_s, cooldown_s
+        self.single_execution, self.auto_approve = single_execution, auto_approve
+        self.probe_mm, self.step_mm, self.rate_hz = probe_mm, step_mm, rate_hz
+        self.phase = Phase.DETECTING
+        self.proposals: dict[str, ProposalRecord] = {}
+        self.current: ProposalRecord | None = None  # the open or executing proposal
+        self.cooldown_until_s = -np.inf
+        self.aborts = 0
+
+    # -- the trial's side -----------------------------------------------------------------
+    def offer(self, proposal: Proposal, now_s: float) -> tuple[Decision, list[Event]]:
+        """The trial's execution hook: what to do with `proposal` now."""
+        pid = f"{self.id_prefix}.{proposal.id}"
+        events: list[Event] = []
+        record = self.proposals.get(pid)
+        if record is None:
+            if self.phase is Phase.DONE:
+                return Decision.VETO, events
+            if now_s < self.cooldown_until_s:
+                return Decision.VETO, events  # not recorded: it never opened
+            if self.current is not None and self.current.status is ProposalStatus.OPEN:
+                events += self._close(self.current, ProposalStatus.REPLACED, now_s,
+                                      f"replaced by proposal {pid}")
+            record = self._open(pid, proposal, now_s)
+            events.append(Event("proposal", now_s, pid, detail=record.summary(now_s)))
+            if self.auto_approve:
+                events += self._approve(record, now_s, "auto-approve (simulated arm)")
+        if record.status is ProposalStatus.EXECUTING:
+            return Decision.APPROVE, events
+        if record.status is ProposalStatus.OPEN and now_s >= record.expires_s:
+            events += self._expire(record, now_s)
+        if record.status is ProposalStatus.OPEN:
+            return Decision.WAIT, events
+        return Decision.VETO, events
+
+    def execution_ended(self, now_s: float, started: bool, more_to_come: bool) -> list[Event]:
+        """The trial stopped following the current proposal: it finished it (started), or
+        could not start it (not started). `more_to_come`: the trial will detect again."""
+        record = self.current
+        if record is None or self.phase is not Phase.EXECUTING:
+            return []
+        self.current = None
+        self.phase = Phase.DETECTING if more_to_come else Phase.DONE
+        if not started:
+            record.status, record.reason = ProposalStatus.DECLINED, "goals out of the arm's reach"
+            return [Event("declined", now_s, record.id, detail={"reason": record.reason})]
+        if record.status is ProposalStatus.EXECUTING:
+            record.status = ProposalStatus.EXECUTED
+        return [Event("executed", now_s, record.id, detail={"status": str(record.status)})]
+
+    def finish(self, now_s: float, reason: str) -> list[Event]:
+        """The trial is over: close whatever is open."""
+        events: list[Event] = []
+        if self.current is not None and self.current.status is ProposalStatus.OPEN:
+            events += self._close(self.current, ProposalStatus.EXPIRED, now_s, "the trial ended")
+        self.current = None
+        if self.phase is not Phase.DONE:
+            self.phase = Phase.DONE
+        events.append(Event("done", now_s, detail={"reason": reason}))
+        return events
+
+    # -- the surgeon's side ---------------------------------------------------------------
+    def check(self, proposal_id: str, now_s: float) -> ProposalRecord:
+        """The proposal a decision is about, or NotFound / Conflict saying why not."""
+        record = self.proposals.get(proposal_id)
+        if record is None:
+            raise NotFound(f"no proposal {proposal_id!r}")
+        if record.status is ProposalStatus.OPEN and now_s >= record.expires_s:
+            raise Conflict(f"proposal {proposal_id} expired at t={record.expires_s:.1f} s")
+        if record.status not in (ProposalStatus.OPEN, ProposalStatus.EXECUTING):
+            reason = f": {record.reason}" if record.reason else ""
+            raise Conflict(f"proposal {proposal_id} is {record.status}{reason}")
+        return record
+
+    def approve(self, proposal_id: str, now_s: float, actor: str) -> tuple[bool, list[Event]]:
+        """Approve the open proposal. Returns (changed, events): approving the one that is
+        executing again changes nothing (idempotent)."""
+        record = self.check(proposal_id, now_s)  # an expired one closes at the next offer
+        if record.status is ProposalStatus.EXECUTING:
+            return False, []
+        return True, self._approve(record, now_s, actor)
+
+    def veto(self, proposal_id: str, now_s: float, actor: str,
+             reason: str | None = None) -> list[Event]:
+        record = self.check(proposal_id, now_s)
+        if record.status is ProposalStatus.EXECUTING:
+            raise Conflict(f"proposal {proposal_id} is executing: abort to stop the arm")
+        events = self._close(record, ProposalStatus.VETOED, now_s, reason or "vetoed",
+                             actor=actor, kind="veto")
+        self.cooldown_until_s = now_s + self.cooldown_s
+        return events
+
+    def abort(self, now_s: float, actor: str) -> tuple[bool, list[Event]]:
+        """Stop the arm: takes effect only while EXECUTING (otherwise a harmless no-op)."""
+        if self.phase is not Phase.EXECUTING or self.current is None:
+            return False, []
+        record = self.current
+        record.status, record.reason = ProposalStatus.ABORTED, f"aborted by {actor}"
+        record.decided_s, record.decided_by = now_s, actor
+        self.aborts += 1
+        self.current = None
+        self.phase = Phase.DONE if self.single_execution else Phase.DETECTING
+        self.cooldown_until_s = now_s + self.cooldown_s
+        return True, [Event("abort", now_s, record.id, actor)]
+
+    # -- internals ------------------------------------------------------------------------
+    def _open(self, pid: str, proposal: Proposal, now_s: float) -> ProposalRecord:
+        world = np.asarray(proposal.waypoints_world_mm, float)
+        record = ProposalRecord(
+            id=pid, created_s=now_s, expires_s=now_s + self.expiry_s,
+            path_px=np.asarray(proposal.trajectory_px), path_world_mm=world,
+            path_base_m=np.asarray(proposal.waypoints_base_m, float),
+            expected_duration_s=expected_duration_s(world, self.step_mm, self.rate_hz,
+                                                    self.probe_mm))
+        self.proposals[pid] = record
+        self.current = record
+        self.phase = Phase.PROPOSED
+        return record
+
+    def _approve(self, record: ProposalRecord, now_s: float, actor: str) -> list[Event]:
+        record.status, record.decided_s, record.decided_by = (ProposalStatus.EXECUTING,
+                                                              now_s, actor)
+        self.phase = Phase.EXECUTING
+        return [Event("approve", now_s, record.id, actor)]
+
+    def _expire(self, record: ProposalRecord, now_s: float) -> list[Event]:
+        events = self._close(record, ProposalStatus.EXPIRED, now_s,
+                             f"not decided within {self.expiry_s:g} s", kind="expire")
+        self.cooldown_until_s = now_s + self.cooldown_s
+        return events
+
+    def _close(self, record: ProposalRecord, status: ProposalStatus, now_s: float,
+               reason: str, actor: str | None = None, kind: str | None = None) -> list[Event]:
+        record.status, record.reason, record.decided_s = status, reason, now_s
+        record.decided_by = actor
+        if self.current is record:
+            self.current = None
+            if self.phase is Phase.PROPOSED:
+                self.phase = Phase.DETECTING
+        return [Event(kind or str(status), now_s, record.id, actor, {"reason": reason})]
