@@ -82,7 +82,7 @@ def serve(settings: Settings) -> int:
 
         viser_server = start_viser(settings.host, settings.viser_port)
         view = _LazyView()
-        viser_url = f"http://HOST:{settings.viser_port}/"
+        viser_url = f"http://HOST:{viser_server.get_port()}/"
     supervisor = Supervisor(Store(settings.db_path), hub, settings.expiry_s,
                             settings.cooldown_s, view=view)
     app = create_app(settings, supervisor, viser_url=viser_url)
@@ -90,7 +90,8 @@ def serve(settings: Settings) -> int:
     print(f"ClearField supervision: open {settings.dashboard_url}\n"
           f"  (access token {source}; the API takes it as 'Authorization: Bearer <token>')\n"
           f"  records: {settings.db_path}"
-          + (f"; 3D view on port {settings.viser_port}" if viser_url else ""), flush=True)
+          + (f"; 3D view on port {viser_server.get_port()}" if viser_url else ""),
+          flush=True)
     # Access logs off: nothing logs request headers, and the token is never in a URL path.
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
                             access_log=False)

@@ -82,6 +82,9 @@ class TrialRequest:
         return TrialConfig(scene=self.scene, injection=self.injection, seed=self.seed,
                            mode=self.mode, width=self.width, height=self.height,
                            render_always=True,
+                           # A surgeon takes time to decide: the trial waits longer for
+                           # progress than the benchmark's automatic approvals need.
+                           stall_s=60.0, max_duration_s=900.0,
                            pipeline=dataclasses.replace(PipelineConfig(), flow_scale=scale))
 
 
@@ -95,7 +98,7 @@ class _Live:
     workflow: Supervision
     status: str = "running"
     error: str | None = None
-    executions_seen: int = 0
+    execution_started: bool = False  # the trial took up the approved proposal
     wall_start: float = 0.0
     sim_start: float = 0.0
     last_frame: object = None
@@ -329,10 +332,13 @@ class Supervisor:
         trial, wf = live.trial, live.workflow
         trial.tick()
         now = trial.time_s
-        if wf.phase is Phase.EXECUTING and trial.phase not in ("executing", "proposed"):
-            started = trial.metrics.executions > live.executions_seen
-            self._write(live, wf.execution_ended(now, started, trial.phase == "detecting"))
-        live.executions_seen = trial.metrics.executions
+        if wf.phase is Phase.EXECUTING:
+            if trial.phase == "executing":
+                live.execution_started = True
+            elif trial.phase != "proposed":  # it finished, or never started
+                self._write(live, wf.execution_ended(now, live.execution_started,
+                                                     trial.phase == "detecting"))
+                live.execution_started = False
         if trial.done:
             self._end_trial(live, "aborted" if trial.metrics.aborted else "done",
                             None)

@@ -179,6 +179,11 @@ class Supervision:
         events: list[Event] = []
         if self.current is not None and self.current.status is ProposalStatus.OPEN:
             events += self._close(self.current, ProposalStatus.EXPIRED, now_s, "the trial ended")
+        elif self.current is not None and self.current.status is ProposalStatus.EXECUTING:
+            self.current.status = ProposalStatus.EXECUTED
+            self.current.reason = "the trial ended during its execution"
+            events.append(Event("executed", now_s, self.current.id,
+                                detail={"reason": self.current.reason}))
         self.current = None
         if self.phase is not Phase.DONE:
             self.phase = Phase.DONE

@@ -195,7 +195,7 @@ async function loadEvents() {
     const list = $("events");
     for (const e of events) {
       const li = document.createElement("li");
-      li.className = e.kind;
+      li.className = `ev-${e.kind}`;
       const when = new Date(1000 * e.at).toLocaleTimeString();
       const what = e.proposal_id ? ` ${e.proposal_id}` : "";
       const who = e.actor ? ` by ${e.actor}` : "";

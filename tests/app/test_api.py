@@ -57,13 +57,13 @@ def test_session_cookie_reads_but_never_writes(client):
     response = client.post("/api/session", headers=AUTH)
     assert response.status_code == 200
     cookie = response.headers["set-cookie"]
-    assert "HttpOnly" in cookie and "SameSite=strict" in cookie.lower().replace(
-        "samesite=strict", "SameSite=strict")
+    assert "httponly" in cookie.lower() and "samesite=strict" in cookie.lower()
     assert TOKEN not in cookie  # the cookie carries a derived value, not the token
     assert client.get("/api/state").status_code == 200  # read-only: the cookie will do
     assert client.get("/api/events").status_code == 200
     assert client.post("/api/abort").status_code == 401  # changes: the header only
     assert client.post("/api/trials", json=TRIAL).status_code == 401
+    client.cookies.clear()
     client.cookies.set("clearfield_session", "forged")
     assert client.get("/api/state").status_code == 403
 
@@ -225,7 +225,8 @@ def test_scripted_trial_end_to_end_and_records_survive_a_restart(settings):
                 pid = current.json()["id"]
                 r = client.post(f"/api/proposals/{pid}/approve", headers=AUTH)
                 assert r.status_code in (200, 409), r.text  # 409: it expired meanwhile
-                approved.append(pid)
+                if r.status_code == 200:
+                    approved.append(pid)
             return None
         status = wait_for(finished, deadline - time.monotonic(), "the trial to finish")
         assert status["status"] == "done"
@@ -238,6 +239,9 @@ def test_scripted_trial_end_to_end_and_records_survive_a_restart(settings):
                                                headers=AUTH).json()]
         assert kinds[0] == "trial_started" and kinds[-1] == "done"
         assert kinds.count("approve") == len(set(approved))
+        executed = [client.get(f"/api/proposals/{pid}", headers=AUTH).json()["status"]
+                    for pid in set(approved)]
+        assert set(executed) == {"executed"}
     # A new server on the same database lists the trial, with its metrics.
     with TestClient(create_app(settings)) as client:
         trials = client.get("/api/trials", headers=AUTH).json()

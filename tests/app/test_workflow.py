@@ -178,3 +178,11 @@ def test_bad_parameters():
         Supervision("t", expiry_s=0)
     with pytest.raises(ValueError):
         Supervision("t", cooldown_s=-1)
+
+
+def test_finish_during_execution_marks_it_executed():
+    wf, pid = opened()
+    wf.approve(pid, 2.0, "s")
+    events = wf.finish(3.0, "field clear")
+    assert [e.kind for e in events] == ["executed", "done"]
+    assert wf.proposals[pid].status is ProposalStatus.EXECUTED
