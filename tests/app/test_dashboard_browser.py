@@ -1,0 +1,94 @@
+"""The dashboard in a real browser: Debian's chromium, headless, driven by Playwright.
+
+A surgeon's session in miniature: open the address `clearfield serve` prints, see the
+endoscope feed update, approve a real proposal, see the arm execute it, abort, see it hold.
+The screenshot goes to test-out/dashboard.png for a person to look at.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.app.conftest import AUTH, TOKEN, wait_for
+
+CHROMIUM = "/usr/bin/chromium"
+OUT = Path(__file__).resolve().parents[2] / "test-out"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+if not shutil.which(CHROMIUM) and not os.environ.get("CLEARFIELD_REQUIRE_BROWSER"):
+    pytest.skip("Debian's chromium is not installed (.ci/run installs it)",
+                allow_module_level=True)
+
+
+@pytest.fixture
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield browser
+        browser.close()
+
+
+def tip(api: httpx.Client) -> np.ndarray:
+    return np.array(api.get("/api/state").json()["arm"]["tip_world_mm"])
+
+
+@pytest.mark.slow
+def test_surgeon_approves_then_aborts(live_server, browser):
+    api = httpx.Client(base_url=live_server.url, headers=AUTH, timeout=10)
+    # The paper's mode: probing at every waypoint makes an execution last seconds.
+    created = api.post("/api/trials", json={"scene": "cavity", "injection": "top-left",
+                                            "seed": 1, "mode": "paper", "realtime": True})
+    assert created.status_code == 201
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{live_server.url}/#token={TOKEN}")
+
+    # The token leaves the address bar at once; the session cookie carries the reads.
+    page.wait_for_function("document.body.dataset.frames > 0", timeout=30_000)
+    assert "token" not in page.url
+    frames = lambda: int(page.evaluate("Number(document.body.dataset.frames)"))  # noqa: E731
+    first = frames()
+    page.wait_for_function(f"document.body.dataset.frames > {first + 5}", timeout=20_000)
+
+    # A real proposal: Approve lights up; click it; the arm executes.
+    page.wait_for_selector("#approve:not([disabled])", timeout=60_000)
+    proposal_id = page.text_content("#proposal-id")
+    assert api.get("/api/proposals/current").json()["id"] == proposal_id
+    page.click("#approve")
+    page.wait_for_function("document.body.dataset.phase === 'EXECUTING'", timeout=10_000)
+    assert page.text_content("#phase") == "EXECUTING"
+    wait_for(lambda: api.get("/api/state").json()["figures"]["time_s"] > 0, 5, "the clock")
+    moving_from = tip(api)
+    wait_for(lambda: np.linalg.norm(tip(api) - moving_from) > 0.5, 10, "the arm to move")
+
+    # Abort from the keyboard's twin, the button: the arm holds where it is.
+    page.click("#abort")
+    page.wait_for_function("document.getElementById('message').textContent"
+                           ".startsWith('Aborted')", timeout=5_000)
+    page.wait_for_function("document.body.dataset.arm === 'holding'", timeout=5_000)
+    held = tip(api)
+    time.sleep(0.5)  # real time passes in a real-time trial; the tip must not
+    assert np.allclose(tip(api), held, atol=0.05)
+    events = [e["kind"] for e in api.get("/api/events").json()]
+    assert events.count("approve") == 1 and "abort" in events
+    aborted = api.get(f"/api/proposals/{proposal_id}").json()
+    assert aborted["status"] == "aborted" and aborted["decided_by"].startswith("dashboard@")
+    page.wait_for_function("document.querySelectorAll('#events li').length >= 3")
+    log = page.text_content("#events")
+    assert "approve" in log and "abort" in log
+
+    OUT.mkdir(exist_ok=True)
+    page.screenshot(path=str(OUT / "dashboard.png"), full_page=True)
+    assert (OUT / "dashboard.png").stat().st_size > 10_000
+    assert errors == []
