@@ -4,16 +4,19 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO   := demo-out
 
-.PHONY: demo test bench lint clean
+.PHONY: demo demo-detect test bench lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-# The simulated cavity filling with blood, and the detector's overlay on it: the picture a
-# surgeon would watch (until the supervision app exists).
+# The supervision app on the simulated cavity: open the address it prints (Ctrl-C stops it).
 demo: $(STAMP)
+	$(VENV)/bin/clearfield serve --scene cavity --injection top-left
+
+# Detection alone on a simulated clip, with the overlay video (the earlier demo).
+demo-detect: $(STAMP)
 	rm -rf $(DEMO)
 	$(VENV)/bin/clearfield sim export cavity --injection top-left --frames 150 --out $(DEMO)/cavity
 	$(VENV)/bin/clearfield detect $(DEMO)/cavity/frames --overlay $(DEMO)/cavity-overlay.mp4 --masks $(DEMO)/cavity-masks.npz
@@ -31,4 +34,4 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 clean:
-	rm -rf $(VENV) $(DEMO) .pytest_cache
+	rm -rf $(VENV) $(DEMO) .pytest_cache test-out clearfield.db*

@@ -13,7 +13,7 @@ import sys
 
 from app.settings import TOKEN_ENV, Settings
 
-__all__ = ["add_parser", "serve"]
+__all__ = ["ServerThread", "add_parser", "serve"]
 
 
 def add_parser(commands) -> None:
@@ -51,47 +51,53 @@ def _cmd(args: argparse.Namespace) -> int:
     return serve(settings)
 
 
-def serve(settings: Settings) -> int:
-    """Run until interrupted."""
-    import uvicorn
-
+def build(settings: Settings):
+    """The app and its 3D view's server (None without one), not yet running."""
     from app.frames import FrameHub
     from app.server import create_app
     from app.store import Store
     from app.supervisor import Supervisor
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    hub = FrameHub()
     view, viser_url, viser_server = None, None, None
     if settings.viser_port:
         from app.scene3d import FieldView3D, start_viser
 
-        class _LazyView:  # the view is built from the first trial it sees
-            def __init__(self) -> None:
-                self.view = None
-
-            def reset(self, trial) -> None:
-                if self.view is None:
-                    self.view = FieldView3D(viser_server, trial)
-                else:
-                    self.view.reset(trial)
-
-            def update(self, trial) -> None:
-                if self.view is not None:
-                    self.view.update(trial)
-
         viser_server = start_viser(settings.host, settings.viser_port)
-        view = _LazyView()
+        view = _LazyView(viser_server, FieldView3D)
         viser_url = f"http://HOST:{viser_server.get_port()}/"
-    supervisor = Supervisor(Store(settings.db_path), hub, settings.expiry_s,
+    supervisor = Supervisor(Store(settings.db_path), FrameHub(), settings.expiry_s,
                             settings.cooldown_s, view=view)
-    app = create_app(settings, supervisor, viser_url=viser_url)
+    return create_app(settings, supervisor, viser_url=viser_url), viser_server
+
+
+class _LazyView:
+    """The 3D view, built from the first trial it is shown."""
+
+    def __init__(self, server, factory) -> None:
+        self.server, self.factory, self.view = server, factory, None
+
+    def reset(self, trial) -> None:
+        if self.view is None:
+            self.view = self.factory(self.server, trial)
+        else:
+            self.view.reset(trial)
+
+    def update(self, trial) -> None:
+        if self.view is not None:
+            self.view.update(trial)
+
+
+def serve(settings: Settings) -> int:
+    """Run until interrupted."""
+    import uvicorn
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    app, viser_server = build(settings)
     source = "from $" + TOKEN_ENV if os.environ.get(TOKEN_ENV) else "generated for this run"
+    view = f"; 3D view on port {viser_server.get_port()}" if viser_server else ""
     print(f"ClearField supervision: open {settings.dashboard_url}\n"
           f"  (access token {source}; the API takes it as 'Authorization: Bearer <token>')\n"
-          f"  records: {settings.db_path}"
-          + (f"; 3D view on port {viser_server.get_port()}" if viser_url else ""),
-          flush=True)
+          f"  records: {settings.db_path}{view}", flush=True)
     # Access logs off: nothing logs request headers, and the token is never in a URL path.
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
                             access_log=False)
@@ -101,6 +107,45 @@ def serve(settings: Settings) -> int:
         if viser_server is not None:
             viser_server.stop()
     return 0
+
+
+class ServerThread:
+    """An app under uvicorn in a background thread, on a free loopback port (tests and
+    benchmarks). A context manager: entering waits until it listens."""
+
+    def __init__(self, app, host: str = "127.0.0.1") -> None:
+        import socket
+        import threading
+
+        import uvicorn
+
+        self.sock = socket.socket()
+        self.sock.bind((host, 0))
+        self.host, self.port = host, self.sock.getsockname()[1]
+        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning",
+                                                    access_log=False))
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
+                                       daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def __enter__(self) -> ServerThread:
+        import time
+
+        self.thread.start()
+        deadline = time.monotonic() + 30
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("the server did not start")
+            time.sleep(0.01)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=10)
+        self.sock.close()
 
 
 if __name__ == "__main__":

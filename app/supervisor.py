@@ -10,6 +10,7 @@ Every decision is written to the store before it takes effect.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import threading
 import time
@@ -39,6 +40,7 @@ __all__ = ["TRIAL_SCENES", "Supervisor", "TrialRequest", "TrialRequestError"]
 
 log = logging.getLogger("clearfield.supervisor")
 
+STATE_PERIOD_S = 0.1  # the live state's refresh period (simulated seconds)
 TRIAL_SCENES = ("cavity",)  # the scenes built for suction trials (the paper's cavity)
 
 PHASE_TEXT = {
@@ -128,10 +130,13 @@ class Supervisor:
         self._thread: threading.Thread | None = None
         self._seq = 0
         self._last_view = 0.0
-        self.tick_log: list[tuple[float, float]] = []  # (wall start, wall duration) per tick
+        self.tick_log: list[tuple[float, float, float]] = []  # per tick, see _loop
         self.keep_tick_log = False
-        self.listeners: list[Callable[[dict], None]] = []  # each audit event, as written
+        self.listeners: list[Callable[[int], None]] = []  # told each new state version
         self.last_event_seq = 0
+        self._state: tuple[int, dict, str] | None = None
+        self._state_sim_s = 0.0
+        self._dirty = False
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -178,6 +183,7 @@ class Supervisor:
             self._live = live
             if self.view is not None:
                 self.view.reset(trial)
+            self._refresh_state()
         self._wake.set()
         return trial_id
 
@@ -192,6 +198,7 @@ class Supervisor:
             # Written first: the arm moves only at the trial's next tick, after this.
             self._write(live, [Event("approve", now, proposal_id, actor)], status="executing")
             changed, _ = live.workflow.approve(proposal_id, now, actor)
+            self._refresh_state()
             return record, changed
 
     def veto(self, proposal_id: str, actor: str, reason: str | None) -> ProposalRecord:
@@ -204,6 +211,7 @@ class Supervisor:
             self._write(live, [Event("veto", now, proposal_id, actor,
                                      {"reason": reason or "vetoed"})], status="vetoed")
             live.workflow.veto(proposal_id, now, actor, reason)
+            self._refresh_state()
             return live.workflow.proposals[proposal_id]
 
     def abort(self, actor: str) -> dict:
@@ -221,6 +229,7 @@ class Supervisor:
             live.workflow.abort(now, actor)
             live.trial.abort()  # the arm holds before the next control tick
             held_ms = 1000.0 * (time.perf_counter() - asked)
+            self._refresh_state()
             return {"aborted": True, "proposal_id": record.id if record else None,
                     "time_s": now, "hold_latency_ms": held_ms,
                     "arm": _arm_state(live.trial)}
@@ -266,35 +275,60 @@ class Supervisor:
         return rows
 
     def state(self) -> dict:
-        with self._lock:
-            live = self._live
-            if live is None:
-                return {"phase": None, "phase_text": "No trial", "trial": None,
-                        "proposal": None, "arm": None, "figures": None}
-            trial, wf = live.trial, live.workflow
-            now = trial.time_s
-            current = wf.current.summary(now) if wf.current is not None else None
-            result = trial.last_result
-            blood_pct = float(result.region.mean() * 100.0) if result is not None else 0.0
-            fluid = trial.field.fluid
-            m = trial.metrics
-            return {
-                "phase": str(wf.phase), "phase_text": PHASE_TEXT[wf.phase],
-                "last_event": self.last_event_seq,
-                "trial": self._trial_view(live, with_metrics=False),
-                "proposal": current,
-                "arm": live.arm if live.status != "running" else _arm_state(trial),
-                "figures": {
-                    "time_s": now,
-                    "blood_area_pct": blood_pct,
-                    "liquid_injected_ml": fluid.injected_ml,
-                    "liquid_remaining_ml": fluid.present_ml,
-                    "liquid_suctioned_pct": m.liquid_suctioned_pct,
-                    "time_to_react_s": m.time_to_react_s,
-                    "max_penetration_mm": m.max_penetration_mm,
-                    "executions": m.executions,
-                },
-            }
+        """The phase, proposal, arm and live figures: a snapshot at most 0.1 s (simulated)
+        old, and fresh after every decision. Computed once for every reader."""
+        cached = self._state
+        if cached is None:
+            with self._lock:
+                self._refresh_state()
+                cached = self._state
+        return cached[1]
+
+    def state_json(self) -> tuple[int, str]:
+        """(version, the state as JSON): encoded once for every live client."""
+        self.state()
+        version, _, text = self._state
+        return version, text
+
+    def _refresh_state(self) -> None:
+        """Take the snapshot (under the lock) and tell the live clients."""
+        state = self._snapshot()
+        version = self._state[0] + 1 if self._state else 1
+        self._state = (version, state, json.dumps({"type": "state", "state": state}))
+        self._state_sim_s = self._live.trial.time_s if self._live else 0.0
+        for listener in list(self.listeners):
+            listener(version)
+
+    def _snapshot(self) -> dict:
+        live = self._live
+        if live is None:
+            return {"phase": None, "phase_text": "No trial", "trial": None,
+                    "last_event": self.last_event_seq, "proposal": None, "arm": None,
+                    "figures": None}
+        trial, wf = live.trial, live.workflow
+        now = trial.time_s
+        current = wf.current.summary(now) if wf.current is not None else None
+        result = trial.last_result
+        blood_pct = float(result.region.mean() * 100.0) if result is not None else 0.0
+        fluid = trial.field.fluid
+        m = trial.metrics
+        return {
+            "phase": str(wf.phase), "phase_text": PHASE_TEXT[wf.phase],
+            "last_event": self.last_event_seq,
+            "trial": self._trial_view(live, with_metrics=False),
+            "proposal": current,
+            "arm": live.arm if live.status != "running" else _arm_state(trial),
+            "figures": {
+                "time_s": now,
+                "blood_area_pct": blood_pct,
+                "liquid_injected_ml": fluid.injected_ml,
+                "liquid_remaining_ml": fluid.present_ml,
+                "liquid_suctioned_pct": m.liquid_suctioned_pct,
+                "time_to_react_s": m.time_to_react_s,
+                "max_penetration_mm": m.max_penetration_mm,
+                "executions": m.executions,
+            },
+        }
 
     # -- the loop -------------------------------------------------------------------------
     def _loop(self) -> None:
@@ -304,6 +338,7 @@ class Supervisor:
                 self._wake.wait(0.1)
                 self._wake.clear()
                 continue
+            lag = 0.0
             if live.request.realtime:
                 lag = (live.trial.time_s - live.sim_start) - (time.perf_counter()
                                                               - live.wall_start)
@@ -321,10 +356,13 @@ class Supervisor:
                     self._end_trial(live, "failed", f"{type(error).__name__}: {error}")
                     continue
                 frame = self._capture_packet(live)
+                if self._dirty or live.trial.time_s - self._state_sim_s >= STATE_PERIOD_S:
+                    self._dirty = False
+                    self._refresh_state()
             if frame is not None:
                 self._publish(*frame)
-            if self.keep_tick_log:
-                self.tick_log.append((tic, time.perf_counter() - tic))
+            if self.keep_tick_log:  # (start, duration, how late against the clock), s
+                self.tick_log.append((tic, time.perf_counter() - tic, -lag))
             if not live.request.realtime:
                 time.sleep(0)  # let the HTTP threads in between ticks
 
@@ -382,6 +420,8 @@ class Supervisor:
         self.store.end_trial(live.id, status, self._metrics(live), error)
         live.arm = _arm_state(live.trial)  # the last reading: the client closes now
         live.trial.close()
+        if self._live is live:
+            self._refresh_state()
 
     # -- records --------------------------------------------------------------------------
     def _write(self, live: _Live, events: list[Event], status: str | None = None) -> None:
@@ -400,10 +440,7 @@ class Supervisor:
                 if new_status:
                     self.store.set_proposal_status(event.proposal_id, new_status,
                                                    event.detail.get("reason"))
-            for listener in list(self.listeners):
-                listener({"seq": seq, "trial_id": live.id, "kind": event.kind,
-                          "time_s": event.time_s, "proposal_id": event.proposal_id,
-                          "actor": event.actor, "detail": event.detail})
+            self._dirty = True
 
     def _require_live(self, proposal_id: str) -> _Live:
         live = self._live

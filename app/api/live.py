@@ -1,18 +1,16 @@
 """The live channel (WebSocket) and the plain video feed (MJPEG).
 
-/api/live sends two kinds of message: text, the state as JSON (about 10 per second, and at
-once after each audit event); binary, frame packets (app.frames). A client acknowledges
-each frame packet with the text "ack"; the next one goes out only then, and it is the
-newest there is, so a slow client skips frames instead of queueing them.
+/api/live sends two kinds of message: text, the state as JSON (each new snapshot: about 10
+a second, and at once after each decision); binary, frame packets (app.frames). A client
+acknowledges each frame packet with the text "ack"; the next one goes out only then, and
+it is the newest there is, so a slow client skips frames instead of queueing them.
 """
 
 from __future__ import annotations
 
 import asyncio
-import json
-import time
 
-from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import StreamingResponse
 
 from app.api.deps import Reader, SupervisorDep, check_websocket
@@ -21,7 +19,7 @@ __all__ = ["router"]
 
 router = APIRouter(prefix="/api")
 
-STATE_PERIOD_S = 0.1
+KEEPALIVE_S = 1.0  # a state check at least this often, changed or not
 BOUNDARY = "clearfield-frame"
 
 
@@ -34,55 +32,52 @@ async def live(websocket: WebSocket) -> None:
         return
     await websocket.accept()
     supervisor, hub = app.state.supervisor, app.state.hub
-    acked = asyncio.Event()
-    acked.set()
-    changed = asyncio.Event()
     loop = asyncio.get_running_loop()
+    acked, changed, sending = asyncio.Event(), asyncio.Event(), asyncio.Lock()
+    acked.set()
 
-    def on_event(_event: dict) -> None:
+    def on_state(_version: int) -> None:  # called from the simulation thread
         loop.call_soon_threadsafe(changed.set)
-
-    supervisor.listeners.append(on_event)
 
     async def receive() -> None:
         while True:
-            message = await websocket.receive_text()
-            if message == "ack":
+            if await websocket.receive_text() == "ack":
                 acked.set()
 
-    reader = asyncio.create_task(receive())
-    seq, last_state = 0, 0.0
-    try:
-        while not reader.done():
-            now = time.monotonic()
-            if changed.is_set() or now - last_state >= STATE_PERIOD_S:
-                changed.clear()
-                last_state = now
-                state = await asyncio.to_thread(supervisor.state)
-                await websocket.send_text(json.dumps({"type": "state", "state": state}))
-            if not acked.is_set():
-                await _first(acked.wait(), changed.wait(), timeout_s=STATE_PERIOD_S)
-                continue
-            packet = await hub.newer(seq, timeout_s=STATE_PERIOD_S)
-            if packet is not None:
-                seq = packet.seq
-                acked.clear()
+    async def frames() -> None:
+        seq = 0
+        while True:
+            await acked.wait()
+            packet = await hub.newer(seq)
+            seq = packet.seq
+            acked.clear()
+            async with sending:
                 await websocket.send_bytes(packet.wire)
-    except (WebSocketDisconnect, RuntimeError):
-        pass
-    finally:
-        reader.cancel()
-        if on_event in supervisor.listeners:
-            supervisor.listeners.remove(on_event)
 
+    async def states() -> None:
+        sent = -1
+        while True:
+            changed.clear()
+            version, text = supervisor.state_json()
+            if version != sent:
+                sent = version
+                async with sending:
+                    await websocket.send_text(text)
+            try:
+                await asyncio.wait_for(changed.wait(), KEEPALIVE_S)
+            except TimeoutError:
+                pass
 
-async def _first(*aws, timeout_s: float) -> None:
-    tasks = [asyncio.ensure_future(a) for a in aws]
+    supervisor.listeners.append(on_state)
+    tasks = [asyncio.create_task(t()) for t in (receive, frames, states)]
     try:
-        await asyncio.wait(tasks, timeout=timeout_s, return_when=asyncio.FIRST_COMPLETED)
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
     finally:
         for task in tasks:
             task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        if on_state in supervisor.listeners:
+            supervisor.listeners.remove(on_state)
 
 
 @router.get("/video.mjpg", dependencies=[Reader], tags=["live"],

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import socket
-import threading
 import time
 from collections.abc import Callable
 
 import pytest
 
+from app.serve import ServerThread
 from app.settings import Settings
 
 TOKEN = "test-token-0123456789abcdef"
@@ -43,37 +42,15 @@ def wait_for(condition: Callable[[], object], timeout_s: float = 60.0, what: str
     pytest.fail(f"timed out after {timeout_s:g} s waiting for {what}")
 
 
-class LiveServer:
+class LiveServer(ServerThread):
     """The app under uvicorn in a thread, on a free loopback port."""
 
     def __init__(self, settings: Settings) -> None:
-        import uvicorn
-
         from app.server import create_app
 
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.port = self.sock.getsockname()[1]
         self.settings = settings
         self.app = create_app(settings)
-        config = uvicorn.Config(self.app, log_level="warning", access_log=False)
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
-                                       daemon=True)
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def __enter__(self) -> LiveServer:
-        self.thread.start()
-        wait_for(lambda: self.server.started, 30, "the server to start")
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=10)
-        self.sock.close()
+        super().__init__(self.app)
 
 
 @pytest.fixture

@@ -1,0 +1,163 @@
+"""The supervision app under load: 10 dashboard clients, one of them slow.
+
+The app runs as `clearfield serve` would (real-time trial, the 3D view updating) under
+uvicorn on loopback. A second process opens 10 WebSocket clients on /api/live, one of which
+acknowledges each frame only after 200 ms (5 frames/s). Meanwhile a headless chromium
+shows the dashboard, and every proposal is approved through the API as soon as the
+dashboard has drawn it. Measured:
+
+- the 100 Hz control loop: how late each tick starts against the simulated clock, and the
+  period between ticks (p50 / p99);
+- frames per second and frame latency (encode to arrival) per client;
+- proposal made (its audit record) to proposal shown in the browser.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from app.serve import ServerThread, build
+from app.settings import Settings
+
+SECONDS = 30.0
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+# Records when the dashboard first draws each proposal id (wall clock, ms).
+SEEN_SCRIPT = """
+window.__seen = {};
+new MutationObserver(() => {
+  const el = document.getElementById('proposal-id');
+  if (el && el.textContent && !(el.textContent in window.__seen))
+    window.__seen[el.textContent] = Date.now();
+}).observe(document, {subtree: true, childList: true, characterData: true});
+"""
+
+
+def _pct(values, q) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def run(out_dir: Path) -> dict:
+    from playwright.sync_api import sync_playwright
+
+    token = secrets.token_urlsafe(24)
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = Settings(token=token, db_path=f"{tmp}/bench.db", viser_port=0,
+                            start_trial=False, cooldown_s=1.0)
+        # The 3D view on a port of its own, as `clearfield serve` runs it.
+        settings_view = Settings(token=token, db_path=settings.db_path, viser_port=8097,
+                                 start_trial=False, cooldown_s=1.0)
+        app, viser_server = build(settings_view)
+        app.state.settings = settings
+        supervisor = app.state.supervisor
+        auth = {"Authorization": f"Bearer {token}"}
+        try:
+            with ServerThread(app) as server:
+                api = httpx.Client(base_url=server.url, headers=auth, timeout=10)
+                trial = api.post("/api/trials", json={
+                    "scene": "cavity", "injection": "top-left", "seed": 4,
+                    "mode": "closed-loop", "auto_approve": False, "realtime": True}).json()
+                cookie = f"clearfield_session={settings.session_value}"
+                clients = subprocess.Popen(
+                    [sys.executable, "-m", "bench.serve_clients",
+                     f"ws://127.0.0.1:{server.port}/api/live", cookie,
+                     "--seconds", str(SECONDS), "--clients", "10", "--slow", "1"],
+                    stdout=subprocess.PIPE, text=True)
+                supervisor.keep_tick_log = True
+                shown_ms = []
+                with sync_playwright() as p:
+                    browser = p.chromium.launch(executable_path="/usr/bin/chromium",
+                                                args=CHROMIUM_ARGS)
+                    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+                    page.add_init_script(SEEN_SCRIPT)
+                    page.goto(f"{server.url}/#token={token}")
+                    end = time.monotonic() + SECONDS
+                    approved = set()
+                    while time.monotonic() < end:
+                        seen = page.evaluate("window.__seen")
+                        for pid, at_ms in seen.items():
+                            if pid in approved:
+                                continue
+                            made = [e for e in api.get("/api/events?limit=5000").json()
+                                    if e["kind"] == "proposal" and e["proposal_id"] == pid]
+                            if made:
+                                shown_ms.append(at_ms - 1000.0 * made[0]["at"])
+                            api.post(f"/api/proposals/{pid}/approve")
+                            approved.add(pid)
+                        time.sleep(0.05)
+                    frames_in_browser = page.evaluate("Number(document.body.dataset.frames)")
+                    browser.close()
+                supervisor.keep_tick_log = False
+                load = json.loads(clients.communicate(timeout=SECONDS + 60)[0])
+                metrics = api.get(f"/api/trials/{trial['id']}").json()["metrics"]
+        finally:
+            if viser_server is not None:
+                viser_server.stop()
+    ticks = np.array(supervisor.tick_log)
+    late_ms = 1000.0 * ticks[:, 2]
+    period_ms = 1000.0 * np.diff(ticks[:, 0])
+    busy_ms = 1000.0 * ticks[:, 1]
+    normal = [c for c in load["clients"] if c["delay_s"] == 0]
+    slow = [c for c in load["clients"] if c["delay_s"] > 0]
+    every_latency = [v for c in load["clients"] for v in c["latency_ms"]]
+    result = {
+        "seconds": SECONDS, "ticks": len(ticks),
+        "tick_late_ms": {"p50": _pct(late_ms, 50), "p99": _pct(late_ms, 99),
+                         "max": float(late_ms.max())},
+        "tick_period_ms": {"p50": _pct(period_ms, 50), "p99": _pct(period_ms, 99)},
+        "tick_busy_ms": {"p50": _pct(busy_ms, 50), "p99": _pct(busy_ms, 99)},
+        "clients": [{"delay_s": c["delay_s"], "fps": c["fps"], "frames": c["frames"],
+                     "skipped": c["skipped"], "latency_ms_p50": _pct(c["latency_ms"], 50),
+                     "latency_ms_p99": _pct(c["latency_ms"], 99),
+                     "latency_ms_max": max(c["latency_ms"], default=float("nan"))}
+                    for c in load["clients"]],
+        "normal_fps_min": min(c["fps"] for c in normal),
+        "slow_fps": [c["fps"] for c in slow],
+        "latency_ms_max_all": max(every_latency, default=float("nan")),
+        "latency_ms_p99_all": _pct(every_latency, 99),
+        "proposal_to_browser_ms": shown_ms,
+        "browser_frames": frames_in_browser,
+        "published_frames": supervisor.hub.published,
+        "trial_metrics": metrics,
+    }
+    _print(result)
+    return result
+
+
+def _print(r: dict) -> None:
+    print(f"Supervision app under load: 10 WebSocket clients (one acking at 5 frames/s) + "
+          f"a chromium dashboard, {r['seconds']:.0f} s of a real-time trial")
+    t = r["tick_late_ms"]
+    print(f"  control loop ({r['ticks']} ticks): start late vs the clock p50 {t['p50']:.2f} ms,"
+          f" p99 {t['p99']:.2f} ms, max {t['max']:.1f} ms; period p50 "
+          f"{r['tick_period_ms']['p50']:.2f} ms, p99 {r['tick_period_ms']['p99']:.2f} ms; "
+          f"work per tick p50 {r['tick_busy_ms']['p50']:.2f} ms, "
+          f"p99 {r['tick_busy_ms']['p99']:.2f} ms")
+    print("  client  ack delay  frames/s  skipped  latency p50 / p99 / max (ms)")
+    for i, c in enumerate(r["clients"]):
+        print(f"  {i:>6}  {1000 * c['delay_s']:>6.0f} ms  {c['fps']:>8.1f}  {c['skipped']:>7}"
+              f"  {c['latency_ms_p50']:>6.1f} / {c['latency_ms_p99']:>6.1f} / "
+              f"{c['latency_ms_max']:>6.1f}")
+    shown = r["proposal_to_browser_ms"]
+    print(f"  normal clients >= {r['normal_fps_min']:.1f} frames/s; every frame's latency "
+          f"<= {r['latency_ms_max_all']:.1f} ms (p99 {r['latency_ms_p99_all']:.1f} ms)")
+    if shown:
+        print(f"  proposal made -> shown in the browser: median {np.median(shown):.0f} ms, "
+              f"max {max(shown):.0f} ms over {len(shown)} proposals")
+    print(f"  frames published {r['published_frames']}, drawn by the browser "
+          f"{r['browser_frames']}")
+
+
+if __name__ == "__main__":
+    out = Path("bench-out")
+    out.mkdir(exist_ok=True)
+    (out / "serve.json").write_text(json.dumps(run(out), indent=1))

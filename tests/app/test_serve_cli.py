@@ -1,0 +1,77 @@
+"""`clearfield serve` as `make demo` runs it: a process that prints its address and token,
+serves the dashboard and the API, runs a trial, and stops cleanly on Ctrl-C."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+
+import httpx
+import pytest
+
+from tests.app.conftest import wait_for
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("token_from_env", [False, True])
+def test_serve_prints_its_address_and_runs_a_trial(tmp_path, token_from_env):
+    port, viser_port = free_port(), free_port()
+    env = {k: v for k, v in os.environ.items() if k != "CLEARFIELD_TOKEN"}
+    if token_from_env:
+        env["CLEARFIELD_TOKEN"] = "from-the-environment-0123"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--viser-port",
+         str(viser_port), "--db", str(tmp_path / "records.db"), "--mode", "paper"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path)
+    lines: list[str] = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = process.stdout.readline()
+            lines.append(line)
+            if "ClearField supervision: open" in line or not line:
+                break
+        address = re.search(r"open (http://127\.0\.0\.1:\d+)/#token=(\S+)", "".join(lines))
+        assert address, "".join(lines)
+        url, token = address.groups()
+        if token_from_env:
+            assert token == "from-the-environment-0123"
+        def healthy():  # the address is printed just before uvicorn binds
+            try:
+                return httpx.get(f"{url}/api/health").json()
+            except httpx.ConnectError:
+                return None
+        assert wait_for(healthy, 30, "the server") == {"status": "ok"}
+        assert httpx.get(f"{url}/api/state").status_code == 401
+        auth = {"Authorization": f"Bearer {token}"}
+        state = wait_for(lambda: httpx.get(f"{url}/api/state", headers=auth).json()
+                         if httpx.get(f"{url}/api/state", headers=auth).json()["trial"]
+                         else None, 30, "the first trial")
+        assert state["trial"]["injection"] == "top-left" and state["trial"]["mode"] == "paper"
+        config = httpx.get(f"{url}/api/config", headers=auth).json()
+        assert config["viser_url"] == f"http://HOST:{viser_port}/"
+        assert httpx.get(f"http://127.0.0.1:{viser_port}/").status_code == 200  # the 3D view
+    finally:
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=30)
+    assert process.returncode in (0, 130), output  # 130: the shell's code for Ctrl-C
+    # The shutdown ran: the trial was ended and recorded, not left "running".
+    with sqlite3.connect(tmp_path / "records.db") as db:
+        rows = db.execute("SELECT status, error FROM trials").fetchall()
+    assert rows == [("aborted", "the server stopped")]
+    # The token is printed once, in the address a person opens; no log line carries it.
+    everything = ("".join(lines) + output).splitlines()
+    assert [line for line in everything if token in line] == [
+        line for line in everything if "ClearField supervision: open" in line]
