@@ -256,7 +256,7 @@ class FieldView3D:
         look_at_m = np.array([size_x / 2, size_y / 2, -20.0]) / 1000.0
         # From beyond the field's lower edge (+y, across from the port), above it (-z).
         self.server.initial_camera.look_at = look_at_m
-        self.server.initial_camera.position = look_at_m + np.array([0.0, 0.15, -0.12])
+        self.server.initial_camera.position = look_at_m + np.array([0.0, 0.10, -0.075])
 
     def _build_frustum(self, trial: Trial) -> None:
         p = self.params

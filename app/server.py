@@ -8,6 +8,7 @@ from pathlib import Path
 
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.middleware.trustedhost import TrustedHostMiddleware
@@ -50,7 +51,8 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
         yield
         supervisor.stop()
 
-    app = FastAPI(title="ClearField supervision", lifespan=lifespan,
+    app = FastAPI(title="ClearField supervision", lifespan=lifespan, docs_url=None,
+                  openapi_url=None,
                   description="Approve or veto each suction trajectory before the arm "
                               "moves; abort at any time. Every endpoint but /api/health "
                               "and the dashboard's files needs the access token.")
@@ -75,6 +77,15 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
         return {"viser_url": app.state.viser_url,
                 "scenes": {s: list(get_scene(s).injections) for s in TRIAL_SCENES},
                 "modes": ["paper", "closed-loop"]}
+
+    # The API's own description also needs the token (header or the dashboard's cookie).
+    @app.get("/openapi.json", dependencies=[Reader], include_in_schema=False)
+    def openapi() -> dict:
+        return app.openapi()
+
+    @app.get("/docs", dependencies=[Reader], include_in_schema=False)
+    def docs():
+        return get_swagger_ui_html(openapi_url="/openapi.json", title="ClearField API")
 
     @app.get("/", include_in_schema=False)
     def dashboard() -> FileResponse:

@@ -41,6 +41,7 @@ __all__ = ["TRIAL_SCENES", "Supervisor", "TrialRequest", "TrialRequestError"]
 log = logging.getLogger("clearfield.supervisor")
 
 STATE_PERIOD_S = 0.1  # the live state's refresh period (simulated seconds)
+MAX_BEHIND_S = 0.25  # real time: a loop this far behind the wall clock lets the debt go
 TRIAL_SCENES = ("cavity",)  # the scenes built for suction trials (the paper's cavity)
 
 PHASE_TEXT = {
@@ -132,6 +133,7 @@ class Supervisor:
         self._last_view = 0.0
         self.tick_log: list[tuple[float, float, float]] = []  # per tick, see _loop
         self.keep_tick_log = False
+        self.slipped_s = 0.0  # real time: wall-clock seconds the simulation fell behind
         self.listeners: list[Callable[[int], None]] = []  # told each new state version
         self.last_event_seq = 0
         self._state: tuple[int, dict, str] | None = None
@@ -180,6 +182,7 @@ class Supervisor:
             self.store.add_trial(trial_id, dataclasses.asdict(request))
             self._write(live, [Event("trial_started", 0.0, detail=dataclasses.asdict(request))])
             live.wall_start, live.sim_start = time.perf_counter(), trial.time_s
+            self.slipped_s = 0.0
             self._live = live
             if self.view is not None:
                 self.view.reset(trial)
@@ -327,6 +330,7 @@ class Supervisor:
                 "time_to_react_s": m.time_to_react_s,
                 "max_penetration_mm": m.max_penetration_mm,
                 "executions": m.executions,
+                "slipped_s": self.slipped_s,  # real time: how far the simulation fell behind
             },
         }
 
@@ -345,6 +349,12 @@ class Supervisor:
                 if lag > 0:
                     self._stop.wait(lag)
                     continue
+                if -lag > MAX_BEHIND_S:
+                    # Too slow for real time here: the simulation falls behind instead of
+                    # racing to catch up, so the feed stays live; the slip is counted.
+                    live.wall_start += -lag
+                    self.slipped_s += -lag
+                    lag = 0.0
             tic = time.perf_counter()
             with self._lock:
                 if self._live is not live or live.status != "running":

@@ -38,12 +38,22 @@ def test_health_needs_no_token(client):
     ("get", "/api/trials/x"), ("get", "/api/proposals/current"), ("get", "/api/proposals/x"),
     ("post", "/api/proposals/x/approve"), ("post", "/api/proposals/x/veto"),
     ("post", "/api/abort"), ("post", "/api/trials"), ("get", "/api/config"),
-    ("post", "/api/session")])
+    ("post", "/api/session"), ("get", "/docs"), ("get", "/openapi.json")])
 def test_every_endpoint_needs_the_token(client, method, path):
     missing = getattr(client, method)(path)
     assert missing.status_code == 401 and "token" in missing.json()["detail"]
     wrong = getattr(client, method)(path, headers={"Authorization": "Bearer not-the-token"})
     assert wrong.status_code == 403 and wrong.json()["detail"]
+
+
+def test_openapi_lists_the_paths(client):
+    spec = client.get("/openapi.json", headers=AUTH).json()
+    for path in ("/api/health", "/api/state", "/api/trials", "/api/trials/{trial_id}",
+                 "/api/proposals/current", "/api/proposals/{proposal_id}",
+                 "/api/proposals/{proposal_id}/approve", "/api/proposals/{proposal_id}/veto",
+                 "/api/abort", "/api/events"):
+        assert path in spec["paths"], path
+    assert client.get("/docs", headers=AUTH).status_code == 200
 
 
 def test_dashboard_files_are_public(client):

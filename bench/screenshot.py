@@ -1,0 +1,73 @@
+"""Regenerates docs/dashboard.jpg: the dashboard, with its 3D view, as a proposal waits.
+
+    python -m bench.screenshot [--out docs/dashboard.jpg]
+
+Runs the app as `clearfield serve` does (the paper's mode), opens it in headless chromium
+(WebGL through SwiftShader for the 3D view) and takes the picture while the first proposal
+waits for the surgeon's decision.
+"""
+
+from __future__ import annotations
+
+import argparse
+import secrets
+import socket
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+
+from app.serve import ServerThread, build
+from app.settings import Settings
+
+ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
+        "--disable-sync", "--no-first-run", "--use-gl=swiftshader",
+        "--enable-unsafe-swiftshader"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--out", type=Path, default=Path("docs/dashboard.jpg"))
+    args = parser.parse_args()
+    from playwright.sync_api import sync_playwright
+
+    token = secrets.token_urlsafe(24)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        viser_port = s.getsockname()[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        app, viser_server = build(Settings(token=token, db_path=f"{tmp}/shot.db",
+                                           viser_port=viser_port, start_trial=False))
+        try:
+            with ServerThread(app) as server, sync_playwright() as p:
+                api = httpx.Client(base_url=server.url,
+                                   headers={"Authorization": f"Bearer {token}"})
+                api.post("/api/trials", json={"scene": "cavity", "injection": "top-left",
+                                              "seed": 1, "mode": "paper", "realtime": True})
+                browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=ARGS)
+                page = browser.new_page(viewport={"width": 1400, "height": 1060})
+                page.goto(f"{server.url}/#token={token}")
+                page.wait_for_selector("#approve:not([disabled])", timeout=60_000)
+                time.sleep(2.0)  # the 3D view draws the proposed path
+                try:  # viser's notice that WebGL runs in software (true here, not in use)
+                    page.frame_locator("#viser").locator(
+                        ".mantine-Notification-closeButton").first.click(timeout=3000)
+                except Exception:  # noqa: BLE001 - a cosmetic step; the picture still counts
+                    pass
+                time.sleep(1.0)
+                args.out.parent.mkdir(parents=True, exist_ok=True)
+                png = page.screenshot(full_page=True)
+                image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+                cv2.imwrite(str(args.out), image, [cv2.IMWRITE_JPEG_QUALITY, 85])
+                browser.close()
+        finally:
+            if viser_server is not None:
+                viser_server.stop()
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
