@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 from fastapi import APIRouter, HTTPException, Request, Response, status
 
 from app.api.deps import COOKIE, Actor, Reader, SupervisorDep, Writer, get_settings
@@ -12,6 +14,17 @@ from app.workflow import Conflict, NotFound
 __all__ = ["router"]
 
 router = APIRouter(prefix="/api")
+
+
+@contextmanager
+def _refusals():
+    """The workflow's refusals as HTTP: unknown ids 404, a closed proposal 409."""
+    try:
+        yield
+    except NotFound as error:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(error)) from None
+    except Conflict as error:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(error)) from None
 
 
 @router.get("/health", response_model=Health, tags=["status"])
@@ -84,12 +97,8 @@ def get_proposal(proposal_id: str, supervisor: SupervisorDep) -> dict:
              dependencies=[Writer], tags=["proposals"])
 def approve(proposal_id: str, supervisor: SupervisorDep, who: Actor) -> Decided:
     """Execute exactly this proposal. Approving the executing one again changes nothing."""
-    try:
+    with _refusals():
         record, changed = supervisor.approve(proposal_id, who)
-    except NotFound as error:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(error)) from None
-    except Conflict as error:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(error)) from None
     return Decided(id=record.id, status=str(record.status), changed=changed)
 
 
@@ -97,12 +106,8 @@ def approve(proposal_id: str, supervisor: SupervisorDep, who: Actor) -> Decided:
              tags=["proposals"])
 def veto(proposal_id: str, supervisor: SupervisorDep, who: Actor,
          body: VetoBody | None = None) -> Decided:
-    try:
+    with _refusals():
         record = supervisor.veto(proposal_id, who, body.reason if body else None)
-    except NotFound as error:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(error)) from None
-    except Conflict as error:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(error)) from None
     return Decided(id=record.id, status=str(record.status), changed=True)
 
 
