@@ -9,7 +9,8 @@ dashboard has drawn it. Measured:
 - the 100 Hz control loop: how late each tick starts against the simulated clock, and the
   period between ticks (p50 / p99);
 - frames per second and frame latency (encode to arrival) per client;
-- proposal made (its audit record) to proposal shown in the browser.
+- proposal made (its audit record) to proposal shown in the browser;
+- abort request to the arm holding (every other approved proposal is aborted 0.1 s in).
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ def run(out_dir: Path) -> dict:
                      "--seconds", str(SECONDS), "--clients", "10", "--slow", "1"],
                     stdout=subprocess.PIPE, text=True)
                 supervisor.keep_tick_log = True
-                shown_ms = []
+                shown_ms, hold_ms = [], []
                 with sync_playwright() as p:
                     browser = p.chromium.launch(executable_path="/usr/bin/chromium",
                                                 args=CHROMIUM_ARGS)
@@ -93,6 +94,11 @@ def run(out_dir: Path) -> dict:
                                 shown_ms.append(at_ms - 1000.0 * made[0]["at"])
                             api.post(f"/api/proposals/{pid}/approve")
                             approved.add(pid)
+                            if len(approved) % 2 == 0:  # every other one is aborted
+                                time.sleep(0.1)
+                                stop = api.post("/api/abort").json()
+                                if stop["aborted"]:
+                                    hold_ms.append(stop["hold_latency_ms"])
                         time.sleep(0.05)
                     frames_in_browser = page.evaluate("Number(document.body.dataset.frames)")
                     browser.close()
@@ -125,6 +131,8 @@ def run(out_dir: Path) -> dict:
         "latency_ms_max_all": max(every_latency, default=float("nan")),
         "latency_ms_p99_all": _pct(every_latency, 99),
         "proposal_to_browser_ms": shown_ms,
+        "abort_hold_ms": hold_ms,
+        "slipped_s": supervisor.slipped_s,
         "browser_frames": frames_in_browser,
         "published_frames": supervisor.hub.published,
         "trial_metrics": metrics,
@@ -153,6 +161,11 @@ def _print(r: dict) -> None:
     if shown:
         print(f"  proposal made -> shown in the browser: median {np.median(shown):.0f} ms, "
               f"max {max(shown):.0f} ms over {len(shown)} proposals")
+    if r["abort_hold_ms"]:
+        print(f"  abort -> arm holding (the API's own timing): median "
+              f"{np.median(r['abort_hold_ms']):.1f} ms, max {max(r['abort_hold_ms']):.1f} ms "
+              f"over {len(r['abort_hold_ms'])} aborts")
+    print(f"  the simulation fell {r['slipped_s']:.1f} s behind real time")
     print(f"  frames published {r['published_frames']}, drawn by the browser "
           f"{r['browser_frames']}")
 
