@@ -106,6 +106,8 @@ class _Live:
     sim_start: float = 0.0
     last_frame: object = None
     arm: dict | None = None  # the arm's last state once the trial has ended
+    view_s: float = -1.0  # the simulated time of the last 3D view update
+    view_failed: bool = False
 
 
 class Supervisor:
@@ -130,7 +132,6 @@ class Supervisor:
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self._seq = 0
-        self._last_view = 0.0
         self.tick_log: list[tuple[float, float, float]] = []  # per tick, see _loop
         self.keep_tick_log = False
         self.slipped_s = 0.0  # real time: wall-clock seconds the simulation fell behind
@@ -387,12 +388,16 @@ class Supervisor:
                 self._write(live, wf.execution_ended(now, live.execution_started,
                                                      trial.phase == "detecting"))
                 live.execution_started = False
+        if self.view is not None and now - live.view_s >= self.view_period_s:
+            live.view_s = now
+            try:
+                self.view.update(trial)
+            except Exception:  # the 3D view is a picture: it never stops a trial
+                if not live.view_failed:
+                    log.error("the 3D view failed:\n%s", traceback.format_exc())
+                live.view_failed = True
         if trial.done:
-            self._end_trial(live, "aborted" if trial.metrics.aborted else "done",
-                            None)
-        if self.view is not None and now - self._last_view >= self.view_period_s:
-            self._last_view = now
-            self.view.update(trial)
+            self._end_trial(live, "aborted" if trial.metrics.aborted else "done", None)
 
     def _offer(self, live: _Live, proposal: Proposal) -> Decision:
         """The trial's execution hook (called inside its tick, so under the lock)."""

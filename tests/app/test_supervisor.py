@@ -1,0 +1,59 @@
+"""The live session without HTTP: the 3D view is fed every trial, and never stops one."""
+
+from __future__ import annotations
+
+from app.frames import FrameHub
+from app.store import Store
+from app.supervisor import Supervisor, TrialRequest
+from tests.app.conftest import wait_for
+
+
+class RecordingView:
+    def __init__(self, fail: bool = False) -> None:
+        self.fail, self.resets, self.updates = fail, [], []
+
+    def reset(self, trial) -> None:
+        self.resets.append(trial)
+
+    def update(self, trial) -> None:
+        self.updates.append((trial, trial.time_s))
+        if self.fail:
+            raise RuntimeError("the 3D view broke")
+
+
+def session(tmp_path, view) -> Supervisor:
+    supervisor = Supervisor(Store(tmp_path / "r.db"), FrameHub(), view=view)
+    supervisor.start()
+    return supervisor
+
+
+def test_the_view_follows_each_new_trial(tmp_path):
+    view = RecordingView()
+    supervisor = session(tmp_path, view)
+    try:
+        request = TrialRequest(realtime=False)
+        supervisor.start_trial(request)
+        first = view.resets[-1]
+        wait_for(lambda: sum(t is first for t, _ in view.updates) >= 3, 30, "view updates")
+        supervisor.start_trial(request)  # its clock starts at zero again
+        second = view.resets[-1]
+        wait_for(lambda: sum(t is second for t, _ in view.updates) >= 3, 30,
+                 "view updates of the second trial")
+        times = [s for t, s in view.updates if t is second]
+        gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
+        assert min(gaps) >= supervisor.view_period_s - 1e-9
+    finally:
+        supervisor.stop()
+
+
+def test_a_failing_view_does_not_stop_the_trial(tmp_path, caplog):
+    view = RecordingView(fail=True)
+    supervisor = session(tmp_path, view)
+    try:
+        trial_id = supervisor.start_trial(TrialRequest(realtime=False))
+        wait_for(lambda: supervisor.state()["figures"]["time_s"] > 1.0, 30, "a simulated second")
+        assert supervisor.trial_status(trial_id)["status"] == "running"
+        assert len(view.updates) > 3
+        assert caplog.text.count("the 3D view failed") == 1  # said once, not every update
+    finally:
+        supervisor.stop()
