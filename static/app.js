@@ -245,6 +245,8 @@ async function startTrial(event) {
 
 function keys(event) {
   if (event.target.matches("input, select, textarea")) return;
+  // A focused button must not also take the key (Space would click it).
+  if (event.target.matches("button")) event.target.blur();
   if (event.key === "Escape" || event.key === " ") { event.preventDefault(); abortArm(); }
   else if (event.key === "a" || event.key === "A") decide("approve");
   else if (event.key === "v" || event.key === "V") decide("veto");
@@ -281,6 +283,8 @@ async function start() {
   $("new-trial").onsubmit = startTrial;
   for (const id of ["show-region", "show-age", "show-points", "show-path"]) $(id).onchange = draw;
   document.addEventListener("keydown", keys);
+  document.addEventListener("keyup", (e) => { if (e.key === " ") e.preventDefault(); });
+  for (const id of ["approve", "veto", "abort"]) $(id).addEventListener("mouseup", (e) => e.currentTarget.blur());
   connect();
 }
 

@@ -92,3 +92,31 @@ def test_surgeon_approves_then_aborts(live_server, browser):
     page.screenshot(path=str(OUT / "dashboard.png"), full_page=True)
     assert (OUT / "dashboard.png").stat().st_size > 10_000
     assert errors == []
+
+
+@pytest.mark.slow
+def test_keyboard_shortcuts(live_server, browser):
+    """V vetoes, A approves, Esc aborts: the surgeon's hands need not leave the keys."""
+    api = httpx.Client(base_url=live_server.url, headers=AUTH, timeout=10)
+    api.post("/api/trials", json={"scene": "cavity", "injection": "bottom-right", "seed": 2,
+                                  "mode": "paper", "realtime": True})
+    page = browser.new_page(viewport={"width": 1200, "height": 900})
+    page.goto(f"{live_server.url}/#token={TOKEN}")
+    page.wait_for_selector("#approve:not([disabled])", timeout=60_000)
+    first = page.text_content("#proposal-id")
+    page.keyboard.press("v")
+    wait_for(lambda: api.get(f"/api/proposals/{first}").json()["status"] == "vetoed", 10,
+             "the veto")
+    page.wait_for_function(f"document.getElementById('proposal-id') && "
+                           f"document.getElementById('proposal-id').textContent !== '{first}'"
+                           " && !document.getElementById('approve').disabled",
+                           timeout=60_000)
+    second = page.text_content("#proposal-id")
+    page.keyboard.press("a")
+    page.wait_for_function("document.body.dataset.phase === 'EXECUTING'", timeout=10_000)
+    page.keyboard.press("Escape")
+    wait_for(lambda: api.get(f"/api/proposals/{second}").json()["status"] == "aborted", 5,
+             "the abort")
+    kinds = [(e["kind"], e["proposal_id"]) for e in api.get("/api/events").json()]
+    assert ("veto", first) in kinds and ("approve", second) in kinds
+    assert ("abort", second) in kinds
