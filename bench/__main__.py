@@ -7,6 +7,7 @@ detect - mean and median IoU per scene, backend and preset, pipeline against the
          threshold-only baseline, on the six simulated detection scenes; box plots.
 ablation - the default config's departures from the paper, one at a time (clips, seed 5).
 suction- the paper's Table I: ten suction trials at each of the cavity's injection points.
+suction_diagnosis - paper-mode trials with one change at a time (not part of all).
 Results also go to bench-out/<name>.json.
 """
 
@@ -17,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from bench import ablation, detect, sim, speed, suction
+from bench import ablation, detect, sim, speed, suction, suction_diagnosis
 from bench.machine import describe
 
 
@@ -25,7 +26,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("which", nargs="?", default="all",
-                        choices=("speed", "sim", "detect", "ablation", "suction", "all"))
+                        choices=("speed", "sim", "detect", "ablation", "suction",
+                                 "suction_diagnosis", "all"))
     parser.add_argument("--out", type=Path, default=Path("bench-out"))
     args = parser.parse_args()
     print(f"machine: {describe()}\n")
@@ -36,6 +38,9 @@ def main() -> int:
             results = module.run(args.out)
             (args.out / f"{name}.json").write_text(json.dumps(results, indent=1))
             print()
+    if args.which == "suction_diagnosis":
+        results = suction_diagnosis.run(args.out)
+        (args.out / "suction_diagnosis.json").write_text(json.dumps(results, indent=1))
     return 0
 
 

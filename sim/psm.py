@@ -2,12 +2,16 @@
 
 `SimPSM` implements `core.arm.Arm` on the URDF in `sim/psm.urdf` (authored from the dVRK's
 DH table; see its header). How the joints are driven: kinematically. Each `tick` writes the
-joint setpoint into PyBullet with `resetJointState`, so the measured tip is exactly where it
-was commanded at the end of every control period, with no lag beyond that period and no
-overshoot, whatever the physics settings. `tick` never steps the physics (the caller owns
-the client and may share it); in case the caller steps it, position motors hold the joints
-at the setpoint in between ticks. The shaft keeps its collision shape, so contacts can be
-queried, but they do not push the arm (a real PSM is stiff against tissue too).
+joint setpoint into PyBullet with `resetJointState`, so by default the measured tip is exactly
+where it was commanded at the end of every control period, with no lag beyond that period and
+no overshoot, whatever the physics settings. `tracking_time_constant_s` > 0 makes the joints
+trail the setpoint as a first-order lag instead (a real PSM's PID does not reach a servo
+setpoint within one period; the dVRK publishes no figure for how far it trails, so the default
+stays 0, and `python -m bench suction_diagnosis` measures what a lag would change). `tick`
+never steps the physics (the caller owns the client and may share it); in case the caller
+steps it, position motors hold the joints where `tick` put them. The shaft keeps its
+collision shape, so contacts can be queried, but they do not push the arm (a real PSM is
+stiff against tissue too).
 
 Units: metres and radians; Cartesian positions are tip positions in the arm's base (RCM)
 frame unless a name says `world`.
@@ -98,6 +102,8 @@ class SimPSM(Arm):
             identity if None.
         home_q: joint positions `home()` goes to (rad, rad, m); within the joint limits.
         urdf_path: the arm's URDF.
+        tracking_time_constant_s: the joints' first-order lag behind the setpoint, s
+            (each tick closes 1 - exp(-dt / tau) of the gap); 0: exact at every tick.
 
     Raises:
         ValueError: for a malformed `T_world_base`, a `home_q` outside the limits or too
@@ -106,7 +112,11 @@ class SimPSM(Arm):
 
     def __init__(self, client: int, T_world_base: np.ndarray | None = None,
                  home_q: tuple[float, float, float] = (0.0, 0.0, 0.12),
-                 urdf_path: str | Path = URDF_PATH):
+                 urdf_path: str | Path = URDF_PATH, tracking_time_constant_s: float = 0.0):
+        if not (math.isfinite(tracking_time_constant_s) and tracking_time_constant_s >= 0):
+            raise ValueError("tracking_time_constant_s must be a finite number of seconds >= 0, "
+                             f"got {tracking_time_constant_s}")
+        self.tracking_time_constant_s = float(tracking_time_constant_s)
         T = np.eye(4) if T_world_base is None else np.array(T_world_base, dtype=float)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f"T_world_base must be a finite 4x4 transform, got shape {T.shape}")
@@ -255,7 +265,12 @@ class SimPSM(Arm):
             self._q_setpoint, arrived = self._move.advance(dt_s)
             if arrived:
                 self._move = None
-        self._apply()
+        if self.tracking_time_constant_s > 0.0:
+            q = self.measured_js()
+            gain = 1.0 - math.exp(-dt_s / self.tracking_time_constant_s)
+            self._apply(q + gain * (self._q_setpoint - q))
+        else:
+            self._apply()
 
     # --- internals -------------------------------------------------------------------------
 
@@ -265,13 +280,17 @@ class SimPSM(Arm):
                              f"{'homed' if self._is_homed else 'not homed'}; it must be "
                              "ENABLED and homed")
 
-    def _apply(self) -> None:
-        """Write the setpoint into PyBullet: joint states exactly, motors to hold them."""
-        for j, q in zip(self._joints, self._q_setpoint, strict=True):
+    def _apply(self, q_now: np.ndarray | None = None) -> None:
+        """Write the joints into PyBullet (`q_now`, default the setpoint), motors to hold them.
+
+        A point between two joint positions within the (convex) limits is within them too.
+        """
+        q_now = self._q_setpoint if q_now is None else q_now
+        for j, q in zip(self._joints, q_now, strict=True):
             pybullet.resetJointState(self.body_id, j, float(q), 0.0, physicsClientId=self.client)
         pybullet.setJointMotorControlArray(
             self.body_id, self._joints, pybullet.POSITION_CONTROL,
-            targetPositions=self._q_setpoint.tolist(), forces=_HOLD_FORCE,
+            targetPositions=np.asarray(q_now).tolist(), forces=_HOLD_FORCE,
             physicsClientId=self.client)
 
     def _tip_world(self) -> np.ndarray:

@@ -87,6 +87,12 @@ class TrialConfig:
     clearance_mm: float = 0.5  # closed loop: goals this far above the tissue seen before
     tool_margin_px: float = 8.0  # widening of the projected tool mask
     rest_depth_mm: float = 2.0  # after a trajectory the tip rests this deep at its end
+    # Where the tip rests after a trajectory instead (world mm), e.g. over the injection point
+    # itself, to measure what the end point's placement costs; None: the trajectory's end.
+    rest_world_mm: tuple[float, float, float] | None = None
+    # The arm's joints trail the setpoint by this first-order lag (sim.psm); 0: exactly
+    # kinematic, the default, since the dVRK publishes no tracking figure to take instead.
+    arm_lag_s: float = 0.0
     settle_s: float = 3.0  # after the injection and the arm are done, before the end
     max_duration_s: float = 120.0
     veto_cooldown_s: float = 1.0
@@ -102,6 +108,9 @@ class TrialConfig:
             raise ValueError(f"depth must be 'exact' or 'stereo', got {self.depth!r}")
         if not self.injected_ml > 0 or not self.injection_rate_ml_s > 0:
             raise ValueError("injected_ml and injection_rate_ml_s must be positive")
+        if self.rest_world_mm is not None and len(self.rest_world_mm) != 3:
+            raise ValueError(f"rest_world_mm must be (x, y, z) in world mm, got "
+                             f"{self.rest_world_mm!r}")
 
 
 @dataclass
@@ -172,7 +181,8 @@ class Trial:
         self.client = pybullet.connect(pybullet.DIRECT)
         self.T_world_base_m = _T_world_base_m(cfg.rcm_world_mm)
         self.T_base_world_m = invert(self.T_world_base_m)
-        self.arm = SimPSM(self.client, self.T_world_base_m)
+        self.arm = SimPSM(self.client, self.T_world_base_m,
+                          tracking_time_constant_s=cfg.arm_lag_s)
         self.arm.enable()
         self.arm.home()
         # Calibration as the trial believes it: camera pose in the base frame, metres, with
@@ -213,6 +223,9 @@ class Trial:
         rcm = np.asarray(cfg.rcm_world_mm, float)
         clean = self.field.capture(shafts_mm=[(rcm, self.tip_world_mm(), SHAFT_RADIUS_MM)])
         self._clean_view = clean.image
+        # The tool covers part of that view: there it shows no tissue to compare with, and
+        # once the tool has moved away the bare tissue would read as changed (residual blood).
+        self._clean_hidden = self.tool_ignore_mask()
         # Depth of the bare tissue (the simulator's; a real system: stereo before the bleed).
         self._clean_depth = self.field.endoscope.left.depth_mm
         self._clean_view_small: np.ndarray | None = None
@@ -330,7 +343,8 @@ class Trial:
         seen flowing and still covers the tissue (core.residual)."""
         h, w = result.age.shape
         small = cv2.resize(frame.image, (w, h), interpolation=cv2.INTER_AREA)
-        hidden = cv2.resize(ignore.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
+        hidden = cv2.resize((ignore | self._clean_hidden).astype(np.uint8), (w, h),
+                            interpolation=cv2.INTER_AREA) > 0
         region = residual_blood(result.age, small, self._clean_small(w, h), hidden)
         if region is None:
             return
@@ -408,6 +422,8 @@ class Trial:
             # (Sec. III-C). The step law still applies on the way down.
             down = np.asarray(self.control_params.gravity_base)
             end = self.proposal.waypoints_base_m[-1] + down * self.config.rest_depth_mm / 1e3
+            if self.config.rest_world_mm is not None:
+                end = self._world_mm_to_base_m(np.asarray(self.config.rest_world_mm, float))
             self.controller = TrajectoryController(self.arm, ControlParams(
                 **{**self.control_params.__dict__, "probe": False}))
             try:

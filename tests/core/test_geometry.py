@@ -97,7 +97,8 @@ def test_transform_identities(r1, t1, r2, t2, points):
     np.testing.assert_allclose(T1 @ invert(T1), np.eye(4), atol=1e-9)
     np.testing.assert_allclose(apply(invert(T1), apply(T1, p)), p, atol=1e-9)
     np.testing.assert_allclose(apply(T1 @ T2, p), apply(T1, apply(T2, p)), atol=1e-9)
-    np.testing.assert_allclose(apply(T1, p[0]), apply(T1, p)[0])
+    # One point and a batch may round differently (seen: -1e-40 against 0).
+    np.testing.assert_allclose(apply(T1, p[0]), apply(T1, p)[0], atol=1e-12)
 
 
 def test_make_transform_rejects_non_rotations():

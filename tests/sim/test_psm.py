@@ -333,3 +333,26 @@ def test_two_arms_in_two_clients_do_not_interfere():
 def test_tick_refuses_a_non_positive_period(arm):
     with pytest.raises(ValueError, match="dt_s"):
         arm.tick(0.0)
+
+
+def test_a_tracking_lag_closes_a_fixed_fraction_of_the_gap_each_tick(client):
+    tau_s = 0.05
+    psm = SimPSM(client, tracking_time_constant_s=tau_s)
+    psm.enable()
+    psm.home()
+    q0 = psm.measured_js()
+    goal_m = HOME_TIP_M + np.array([0.0, 0.0, -0.01])
+    psm.servo_cp(goal_m)
+    q_goal = ik_tip(goal_m)
+    gain = 1.0 - math.exp(-0.01 / tau_s)
+    psm.tick(0.01)
+    np.testing.assert_allclose(psm.measured_js(), q0 + gain * (q_goal - q0), atol=1e-9)
+    for _ in range(100):  # 1 s, 20 time constants
+        psm.tick(0.01)
+    np.testing.assert_allclose(psm.measured_cp()[:3, 3], goal_m, atol=1e-6)
+    np.testing.assert_allclose(psm.setpoint_js(), q_goal)
+
+
+def test_a_negative_tracking_lag_is_refused(client):
+    with pytest.raises(ValueError, match="tracking_time_constant_s"):
+        SimPSM(client, tracking_time_constant_s=-0.01)

@@ -41,6 +41,17 @@ def test_a_short_closed_loop_trial_removes_most_of_the_blood(make_trial):
     assert metrics.removed_ml == pytest.approx(fluid.removed_ml)
 
 
+@pytest.mark.slow
+def test_the_tip_rests_where_rest_world_mm_says_after_its_trajectory(make_trial):
+    rest_mm = (30.0, 60.0, -8.0)
+    config = dataclasses.replace(SHORT, mode="paper", injected_ml=4.0, rest_world_mm=rest_mm,
+                                 arm_lag_s=0.02)
+    trial = make_trial(config)
+    trial.run()
+    assert trial.metrics.executions == 1
+    assert np.linalg.norm(trial.tip_world_mm() - rest_mm) <= 2.0  # the controller's reach
+
+
 def test_nothing_moves_the_arm_without_an_approval(make_trial):
     seen = []
 
@@ -98,3 +109,5 @@ def test_bad_trial_configs():
         TrialConfig(mode="fast")
     with pytest.raises(ValueError, match="depth"):
         TrialConfig(depth="lidar")
+    with pytest.raises(ValueError, match="rest_world_mm"):
+        TrialConfig(rest_world_mm=(1.0, 2.0))
