@@ -99,8 +99,10 @@ def serve(settings: Settings) -> int:
           f"  (access token {source}; the API takes it as 'Authorization: Bearer <token>')\n"
           f"  records: {settings.db_path}{view}", flush=True)
     # Access logs off: nothing logs request headers, and the token is never in a URL path.
+    # No per-message deflate: the frames are JPEG already, and compressing them again for
+    # each client would undo "encoded once for all clients".
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
-                            access_log=False)
+                            access_log=False, ws_per_message_deflate=False)
     try:
         uvicorn.Server(config).run()
     finally:
@@ -123,7 +125,8 @@ class ServerThread:
         self.sock.bind((host, 0))
         self.host, self.port = host, self.sock.getsockname()[1]
         self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning",
-                                                    access_log=False))
+                                                    access_log=False,
+                                                    ws_per_message_deflate=False))
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
                                        daemon=True)
 

@@ -43,11 +43,40 @@ new MutationObserver(() => {
 """
 
 
+class _Decisions:
+    """Approves each proposal once it is shown, and aborts every other one 0.1 s in."""
+
+    def __init__(self, api: httpx.Client) -> None:
+        self.api, self.approved = api, set()
+        self.shown_ms: list[float] = []
+        self.hold_ms: list[float] = []
+
+    def act(self, seen: dict) -> None:
+        """`seen`: proposal id -> when the browser drew it (ms since the epoch) or None."""
+        for pid, at_ms in seen.items():
+            if pid in self.approved:
+                continue
+            made = [e for e in self.api.get("/api/events?limit=5000").json()
+                    if e["kind"] == "proposal" and e["proposal_id"] == pid]
+            if made and at_ms is not None:
+                self.shown_ms.append(at_ms - 1000.0 * made[0]["at"])
+            self.api.post(f"/api/proposals/{pid}/approve")
+            self.approved.add(pid)
+            if len(self.approved) % 2 == 0:
+                time.sleep(0.1)
+                stop = self.api.post("/api/abort").json()
+                if stop["aborted"]:
+                    self.hold_ms.append(stop["hold_latency_ms"])
+
+
 def _pct(values, q) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
 
-def run(out_dir: Path) -> dict:
+def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = True,
+        seconds: float = SECONDS) -> dict:
+    """Measure (see the module docstring). `clients`, `browser` and `view` switch the load's
+    parts, to tell what costs what."""
     from playwright.sync_api import sync_playwright
 
     token = secrets.token_urlsafe(24)
@@ -55,7 +84,8 @@ def run(out_dir: Path) -> dict:
         settings = Settings(token=token, db_path=f"{tmp}/bench.db", viser_port=0,
                             start_trial=False, cooldown_s=1.0)
         # The 3D view on a port of its own, as `clearfield serve` runs it.
-        settings_view = Settings(token=token, db_path=settings.db_path, viser_port=8097,
+        settings_view = Settings(token=token, db_path=settings.db_path,
+                                 viser_port=8097 if view else 0,
                                  start_trial=False, cooldown_s=1.0)
         app, viser_server = build(settings_view)
         app.state.settings = settings
@@ -68,42 +98,40 @@ def run(out_dir: Path) -> dict:
                     "scene": "cavity", "injection": "top-left", "seed": 4,
                     "mode": "closed-loop", "auto_approve": False, "realtime": True}).json()
                 cookie = f"clearfield_session={settings.session_value}"
-                clients = subprocess.Popen(
-                    [sys.executable, "-m", "bench.serve_clients",
-                     f"ws://127.0.0.1:{server.port}/api/live", cookie,
-                     "--seconds", str(SECONDS), "--clients", "10", "--slow", "1"],
-                    stdout=subprocess.PIPE, text=True)
+                process = None
+                if clients:
+                    process = subprocess.Popen(
+                        [sys.executable, "-m", "bench.serve_clients",
+                         f"ws://127.0.0.1:{server.port}/api/live", cookie,
+                         "--seconds", str(seconds), "--clients", str(clients), "--slow", "1"],
+                        stdout=subprocess.PIPE, text=True)
                 supervisor.keep_tick_log = True
-                shown_ms, hold_ms = [], []
-                with sync_playwright() as p:
-                    browser = p.chromium.launch(executable_path="/usr/bin/chromium",
-                                                args=CHROMIUM_ARGS)
-                    page = browser.new_page(viewport={"width": 1400, "height": 1000})
-                    page.add_init_script(SEEN_SCRIPT)
-                    page.goto(f"{server.url}/#token={token}")
-                    end = time.monotonic() + SECONDS
-                    approved = set()
+                decisions = _Decisions(api)
+                frames_in_browser = None
+                if browser:
+                    with sync_playwright() as p:
+                        chromium = p.chromium.launch(executable_path="/usr/bin/chromium",
+                                                     args=CHROMIUM_ARGS)
+                        page = chromium.new_page(viewport={"width": 1400, "height": 1000})
+                        page.add_init_script(SEEN_SCRIPT)
+                        page.goto(f"{server.url}/#token={token}")
+                        end = time.monotonic() + seconds
+                        while time.monotonic() < end:
+                            decisions.act(page.evaluate("window.__seen"))
+                            time.sleep(0.05)
+                        frames_in_browser = page.evaluate(
+                            "Number(document.body.dataset.frames)")
+                        chromium.close()
+                else:
+                    end = time.monotonic() + seconds
                     while time.monotonic() < end:
-                        seen = page.evaluate("window.__seen")
-                        for pid, at_ms in seen.items():
-                            if pid in approved:
-                                continue
-                            made = [e for e in api.get("/api/events?limit=5000").json()
-                                    if e["kind"] == "proposal" and e["proposal_id"] == pid]
-                            if made:
-                                shown_ms.append(at_ms - 1000.0 * made[0]["at"])
-                            api.post(f"/api/proposals/{pid}/approve")
-                            approved.add(pid)
-                            if len(approved) % 2 == 0:  # every other one is aborted
-                                time.sleep(0.1)
-                                stop = api.post("/api/abort").json()
-                                if stop["aborted"]:
-                                    hold_ms.append(stop["hold_latency_ms"])
+                        current = api.get("/api/proposals/current")
+                        if current.status_code == 200:
+                            decisions.act({current.json()["id"]: None})
                         time.sleep(0.05)
-                    frames_in_browser = page.evaluate("Number(document.body.dataset.frames)")
-                    browser.close()
                 supervisor.keep_tick_log = False
-                load = json.loads(clients.communicate(timeout=SECONDS + 60)[0])
+                load = (json.loads(process.communicate(timeout=seconds + 60)[0]) if process
+                        else {"clients": []})
                 metrics = api.get(f"/api/trials/{trial['id']}").json()["metrics"]
         finally:
             if viser_server is not None:
@@ -116,7 +144,8 @@ def run(out_dir: Path) -> dict:
     slow = [c for c in load["clients"] if c["delay_s"] > 0]
     every_latency = [v for c in load["clients"] for v in c["latency_ms"]]
     result = {
-        "seconds": SECONDS, "ticks": len(ticks),
+        "seconds": seconds, "clients_n": clients, "browser": browser, "view": view,
+        "ticks": len(ticks),
         "tick_late_ms": {"p50": _pct(late_ms, 50), "p99": _pct(late_ms, 99),
                          "max": float(late_ms.max())},
         "tick_period_ms": {"p50": _pct(period_ms, 50), "p99": _pct(period_ms, 99)},
@@ -126,12 +155,12 @@ def run(out_dir: Path) -> dict:
                      "latency_ms_p99": _pct(c["latency_ms"], 99),
                      "latency_ms_max": max(c["latency_ms"], default=float("nan"))}
                     for c in load["clients"]],
-        "normal_fps_min": min(c["fps"] for c in normal),
+        "normal_fps_min": min((c["fps"] for c in normal), default=float("nan")),
         "slow_fps": [c["fps"] for c in slow],
         "latency_ms_max_all": max(every_latency, default=float("nan")),
         "latency_ms_p99_all": _pct(every_latency, 99),
-        "proposal_to_browser_ms": shown_ms,
-        "abort_hold_ms": hold_ms,
+        "proposal_to_browser_ms": decisions.shown_ms,
+        "abort_hold_ms": decisions.hold_ms,
         "slipped_s": supervisor.slipped_s,
         "browser_frames": frames_in_browser,
         "published_frames": supervisor.hub.published,
@@ -142,8 +171,10 @@ def run(out_dir: Path) -> dict:
 
 
 def _print(r: dict) -> None:
-    print(f"Supervision app under load: 10 WebSocket clients (one acking at 5 frames/s) + "
-          f"a chromium dashboard, {r['seconds']:.0f} s of a real-time trial")
+    load = [f"{r['clients_n']} WebSocket clients (one acking at 5 frames/s)"] * bool(
+        r["clients_n"]) + ["a chromium dashboard"] * r["browser"] + ["the 3D view"] * r["view"]
+    print(f"Supervision app, {r['seconds']:.0f} s of a real-time trial, with "
+          f"{', '.join(load) or 'no load'}")
     t = r["tick_late_ms"]
     print(f"  control loop ({r['ticks']} ticks): start late vs the clock p50 {t['p50']:.2f} ms,"
           f" p99 {t['p99']:.2f} ms, max {t['max']:.1f} ms; period p50 "
@@ -171,6 +202,15 @@ def _print(r: dict) -> None:
 
 
 if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m bench.serve", description=__doc__)
+    parser.add_argument("--clients", type=int, default=10)
+    parser.add_argument("--no-browser", action="store_true")
+    parser.add_argument("--no-view", action="store_true")
+    parser.add_argument("--seconds", type=float, default=SECONDS)
+    a = parser.parse_args()
     out = Path("bench-out")
     out.mkdir(exist_ok=True)
-    (out / "serve.json").write_text(json.dumps(run(out), indent=1))
+    result = run(out, a.clients, not a.no_browser, not a.no_view, a.seconds)
+    (out / "serve.json").write_text(json.dumps(result, indent=1))
