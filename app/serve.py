@@ -51,23 +51,34 @@ def _cmd(args: argparse.Namespace) -> int:
     return serve(settings)
 
 
-def build(settings: Settings):
-    """The app and its 3D view's server (None without one), not yet running."""
+def make_view(settings: Settings):
+    """The 3D view and its viser server, or (None, None) when settings.viser_port is 0."""
+    if not settings.viser_port:
+        return None, None
+    from app.scene3d import FieldView3D, start_viser
+
+    viser_server = start_viser(settings.host, settings.viser_port)
+    return _LazyView(viser_server, FieldView3D), viser_server
+
+
+def build(settings: Settings, engine: bool = True):
+    """The app, not yet running, and the 3D view's server when it lives in this process.
+
+    engine: run the trial loop in its own process (app.engine), as `clearfield serve`
+        does; otherwise in a thread of this one (tests, and the 3D view in-process).
+    """
+    from app.engine import EngineClient
     from app.frames import FrameHub
     from app.server import create_app
     from app.store import Store
     from app.supervisor import Supervisor
 
-    view, viser_url, viser_server = None, None, None
-    if settings.viser_port:
-        from app.scene3d import FieldView3D, start_viser
-
-        viser_server = start_viser(settings.host, settings.viser_port)
-        view = _LazyView(viser_server, FieldView3D)
-        viser_url = f"http://HOST:{viser_server.get_port()}/"
+    if engine:
+        return create_app(settings, EngineClient(settings)), None
+    view, viser_server = make_view(settings)
     supervisor = Supervisor(Store(settings.db_path), FrameHub(), settings.expiry_s,
                             settings.cooldown_s, view=view)
-    return create_app(settings, supervisor, viser_url=viser_url), viser_server
+    return create_app(settings, supervisor), viser_server
 
 
 class _LazyView:
@@ -94,7 +105,7 @@ def serve(settings: Settings) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     app, viser_server = build(settings)
     source = "from $" + TOKEN_ENV if os.environ.get(TOKEN_ENV) else "generated for this run"
-    view = f"; 3D view on port {viser_server.get_port()}" if viser_server else ""
+    view = f"; 3D view on port {settings.viser_port}" if settings.viser_port else ""
     print(f"ClearField supervision: open {settings.dashboard_url}\n"
           f"  (access token {source}; the API takes it as 'Authorization: Bearer <token>')\n"
           f"  records: {settings.db_path}{view}", flush=True)

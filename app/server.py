@@ -74,7 +74,9 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
     def config() -> dict:
         """What the dashboard needs to know: the 3D view's address, the valid choices."""
         from sim.scenes import get_scene
-        return {"viser_url": app.state.viser_url,
+        port = getattr(supervisor, "viser_port", None)  # the engine's, once it runs
+        url = app.state.viser_url or (f"http://HOST:{port}/" if port else None)
+        return {"viser_url": url,
                 "scenes": {s: list(get_scene(s).injections) for s in TRIAL_SCENES},
                 "modes": ["paper", "closed-loop"]}
 

@@ -270,6 +270,20 @@ class Supervisor:
         row = self.store.trial(trial_id)
         return None if row is None else _stored_trial_view(row)
 
+    def tick_log_start(self) -> None:
+        """Record every tick from now on: (start, duration, lateness) in seconds."""
+        self.tick_log.clear()
+        self.keep_tick_log = True
+
+    def tick_log_stop(self) -> tuple[list, float]:
+        """Stop recording; the ticks and how far real time slipped (s)."""
+        self.keep_tick_log = False
+        return list(self.tick_log), self.slipped_s
+
+    def events(self, after: int = 0, limit: int = 500) -> list[dict]:
+        """The audit log, newest last."""
+        return self.store.events(after=after, limit=limit)
+
     def trials(self) -> list[dict]:
         rows = [_stored_trial_view(r) for r in self.store.trials()]
         with self._lock:

@@ -41,6 +41,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         app, viser_server = build(Settings(token=token, db_path=f"{tmp}/shot.db",
                                            viser_port=viser_port, start_trial=False))
+        # (the engine process holds the 3D view; viser_server is None then)
         try:
             with ServerThread(app) as server, sync_playwright() as p:
                 api = httpx.Client(base_url=server.url,

@@ -1,10 +1,11 @@
 """The supervision app under load: 10 dashboard clients, one of them slow.
 
-The app runs as `clearfield serve` would (real-time trial, the 3D view updating) under
-uvicorn on loopback. A second process opens 10 WebSocket clients on /api/live, one of which
-acknowledges each frame only after 200 ms (5 frames/s). Meanwhile a headless chromium
-shows the dashboard, and every proposal is approved through the API as soon as the
-dashboard has drawn it. Measured:
+The app runs as `clearfield serve` would (real-time trial loop in its own process, the 3D
+view updating) under uvicorn on loopback. A second process opens 10 WebSocket clients on
+/api/live, one of which acknowledges each frame only after 200 ms (5 frames/s). Meanwhile
+a headless chromium shows the dashboard (its 3D frame left empty: software WebGL would take
+a core), and every proposal is approved through the API as soon as the dashboard has drawn
+it. Measured:
 
 - the 100 Hz control loop: how late each tick starts against the simulated clock, and the
   period between ticks (p50 / p99);
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import json
 import secrets
+import socket
 import subprocess
 import sys
 import tempfile
@@ -69,26 +71,28 @@ class _Decisions:
                     self.hold_ms.append(stop["hold_latency_ms"])
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _pct(values, q) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
 
 def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = True,
-        seconds: float = SECONDS) -> dict:
+        seconds: float = SECONDS, engine: bool = True) -> dict:
     """Measure (see the module docstring). `clients`, `browser` and `view` switch the load's
-    parts, to tell what costs what."""
+    parts, to tell what costs what; `engine=False` runs the trial loop in the web server's
+    own process instead of its own (app.engine)."""
     from playwright.sync_api import sync_playwright
 
     token = secrets.token_urlsafe(24)
     with tempfile.TemporaryDirectory() as tmp:
-        settings = Settings(token=token, db_path=f"{tmp}/bench.db", viser_port=0,
-                            start_trial=False, cooldown_s=1.0)
-        # The 3D view on a port of its own, as `clearfield serve` runs it.
-        settings_view = Settings(token=token, db_path=settings.db_path,
-                                 viser_port=8097 if view else 0,
-                                 start_trial=False, cooldown_s=1.0)
-        app, viser_server = build(settings_view)
-        app.state.settings = settings
+        settings = Settings(token=token, db_path=f"{tmp}/bench.db", start_trial=False,
+                            viser_port=_free_port() if view else 0, cooldown_s=1.0)
+        app, viser_server = build(settings, engine=engine)
         supervisor = app.state.supervisor
         auth = {"Authorization": f"Bearer {token}"}
         try:
@@ -105,7 +109,7 @@ def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = Tru
                          f"ws://127.0.0.1:{server.port}/api/live", cookie,
                          "--seconds", str(seconds), "--clients", str(clients), "--slow", "1"],
                         stdout=subprocess.PIPE, text=True)
-                supervisor.keep_tick_log = True
+                supervisor.tick_log_start()
                 decisions = _Decisions(api)
                 frames_in_browser = None
                 if browser:
@@ -114,6 +118,12 @@ def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = Tru
                                                      args=CHROMIUM_ARGS)
                         page = chromium.new_page(viewport={"width": 1400, "height": 1000})
                         page.add_init_script(SEEN_SCRIPT)
+                        if settings.viser_port:
+                            # The server runs the 3D view for its clients, but this browser
+                            # would draw it with software WebGL (no GPU here), which takes
+                            # a whole core and is no part of the server's cost.
+                            page.route(f"http://127.0.0.1:{settings.viser_port}/**",
+                                       lambda route: route.abort())
                         page.goto(f"{server.url}/#token={token}")
                         end = time.monotonic() + seconds
                         while time.monotonic() < end:
@@ -129,14 +139,14 @@ def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = Tru
                         if current.status_code == 200:
                             decisions.act({current.json()["id"]: None})
                         time.sleep(0.05)
-                supervisor.keep_tick_log = False
+                tick_log, slipped_s = supervisor.tick_log_stop()
                 load = (json.loads(process.communicate(timeout=seconds + 60)[0]) if process
                         else {"clients": []})
                 metrics = api.get(f"/api/trials/{trial['id']}").json()["metrics"]
         finally:
             if viser_server is not None:
                 viser_server.stop()
-    ticks = np.array(supervisor.tick_log)
+    ticks = np.array(tick_log)
     late_ms = 1000.0 * ticks[:, 2]
     period_ms = 1000.0 * np.diff(ticks[:, 0])
     busy_ms = 1000.0 * ticks[:, 1]
@@ -145,6 +155,7 @@ def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = Tru
     every_latency = [v for c in load["clients"] for v in c["latency_ms"]]
     result = {
         "seconds": seconds, "clients_n": clients, "browser": browser, "view": view,
+        "engine_process": engine,
         "ticks": len(ticks),
         "tick_late_ms": {"p50": _pct(late_ms, 50), "p99": _pct(late_ms, 99),
                          "max": float(late_ms.max())},
@@ -161,9 +172,9 @@ def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = Tru
         "latency_ms_p99_all": _pct(every_latency, 99),
         "proposal_to_browser_ms": decisions.shown_ms,
         "abort_hold_ms": decisions.hold_ms,
-        "slipped_s": supervisor.slipped_s,
+        "slipped_s": slipped_s,
         "browser_frames": frames_in_browser,
-        "published_frames": supervisor.hub.published,
+        "published_frames": supervisor.hub.published,  # as the web server received them
         "trial_metrics": metrics,
     }
     _print(result)
@@ -173,8 +184,9 @@ def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = Tru
 def _print(r: dict) -> None:
     load = [f"{r['clients_n']} WebSocket clients (one acking at 5 frames/s)"] * bool(
         r["clients_n"]) + ["a chromium dashboard"] * r["browser"] + ["the 3D view"] * r["view"]
-    print(f"Supervision app, {r['seconds']:.0f} s of a real-time trial, with "
-          f"{', '.join(load) or 'no load'}")
+    where = "its own process" if r["engine_process"] else "the web server's process"
+    print(f"Supervision app, {r['seconds']:.0f} s of a real-time trial (loop in {where}), "
+          f"with {', '.join(load) or 'no load'}")
     t = r["tick_late_ms"]
     print(f"  control loop ({r['ticks']} ticks): start late vs the clock p50 {t['p50']:.2f} ms,"
           f" p99 {t['p99']:.2f} ms, max {t['max']:.1f} ms; period p50 "
@@ -209,8 +221,11 @@ if __name__ == "__main__":
     parser.add_argument("--no-browser", action="store_true")
     parser.add_argument("--no-view", action="store_true")
     parser.add_argument("--seconds", type=float, default=SECONDS)
+    parser.add_argument("--in-process", action="store_true",
+                        help="the trial loop in the web server's process (for comparison)")
     a = parser.parse_args()
     out = Path("bench-out")
     out.mkdir(exist_ok=True)
-    result = run(out, a.clients, not a.no_browser, not a.no_view, a.seconds)
+    result = run(out, a.clients, not a.no_browser, not a.no_view, a.seconds,
+                 engine=not a.in_process)
     (out / "serve.json").write_text(json.dumps(result, indent=1))

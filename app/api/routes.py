@@ -50,7 +50,7 @@ def state(supervisor: SupervisorDep) -> dict:
 @router.get("/events", dependencies=[Reader], tags=["status"])
 def events(supervisor: SupervisorDep, after: int = 0, limit: int = 500) -> list[dict]:
     """The audit log, newest last."""
-    return supervisor.store.events(after=after, limit=max(1, min(limit, 5000)))
+    return supervisor.events(after=after, limit=max(1, min(limit, 5000)))
 
 
 @router.post("/trials", status_code=status.HTTP_201_CREATED, response_model=TrialCreated,

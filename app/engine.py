@@ -1,0 +1,191 @@
+"""The trial loop in a process of its own, so the web server never holds its interpreter.
+
+The 100 Hz control loop and the web server serving ten clients do not fit in one Python
+interpreter on two cores: they share its lock, and the loop misses its period. `clearfield
+serve` therefore runs the `Supervisor` (the trial, its workflow, the records, the 3D view)
+in an engine process, and the web server talks to it through `EngineClient`, which has the
+Supervisor's methods:
+
+- commands (start_trial, approve, veto, abort, and the reads) go over one pipe, one at a
+  time, and come back with the result or the very exception the Supervisor raised;
+- frame packets and state snapshots come back over a second pipe, in the engine's order:
+  each frame is still encoded once, in the engine, and handed to the server's `FrameHub`.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import threading
+import traceback
+
+from app.frames import FrameHub
+from app.settings import Settings
+
+__all__ = ["EngineClient", "EngineError"]
+
+log = logging.getLogger("clearfield.engine")
+
+# The Supervisor's methods the server may call, and nothing else.
+COMMANDS = ("start_trial", "approve", "veto", "abort", "state", "proposal",
+            "current_proposal", "trial_status", "trials", "events", "tick_log_start",
+            "tick_log_stop")
+
+
+class EngineError(RuntimeError):
+    """The engine process failed or went away."""
+
+
+class _PipeHub:
+    """The engine's side of the FrameHub: every packet goes to the server, once."""
+
+    def __init__(self, out) -> None:
+        self.out, self.published = out, 0
+
+    def publish(self, packet) -> None:
+        self.published += 1
+        self.out.send(("frame", packet))
+
+
+def _engine_main(settings: Settings, commands, out) -> None:  # pragma: no cover - subprocess
+    from app.serve import make_view
+    from app.store import Store
+    from app.supervisor import Supervisor
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    view, viser_server = make_view(settings)
+    out_lock = threading.Lock()
+
+    class LockedOut:  # the loop thread and this thread both send
+        def send(self, message) -> None:
+            with out_lock:
+                out.send(message)
+
+    locked = LockedOut()
+    supervisor = Supervisor(Store(settings.db_path), _PipeHub(locked), settings.expiry_s,
+                            settings.cooldown_s, view=view)
+
+    def on_state(version: int) -> None:
+        _, state, text = supervisor._state
+        locked.send(("state", version, state, text))
+
+    supervisor.listeners.append(on_state)
+    supervisor.start()
+    locked.send(("ready", viser_server.get_port() if viser_server else None))
+    try:
+        while True:
+            try:
+                name, args, kwargs = commands.recv()
+            except EOFError:
+                break
+            if name == "stop":
+                break
+            if name not in COMMANDS:
+                commands.send(("error", AttributeError(name), ""))
+                continue
+            try:
+                commands.send(("ok", getattr(supervisor, name)(*args, **kwargs)))
+            except Exception as error:  # noqa: BLE001 - handed back to the caller
+                commands.send(("error", error, traceback.format_exc()))
+    finally:
+        supervisor.stop()
+        if viser_server is not None:
+            viser_server.stop()
+        commands.send(("stopped", None))
+
+
+class EngineClient:
+    """The web server's handle on the engine process; quacks like a Supervisor.
+
+    Args:
+        settings: the engine's settings (database, 3D view port, expiry, cool-down).
+    """
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.hub = FrameHub()
+        self.listeners: list = []
+        self.viser_port: int | None = None
+        self._state: tuple[int, dict, str] | None = None
+        self._lock = threading.Lock()
+        self._ready = threading.Event()
+        self._process = None
+        self._commands = None
+
+    def start(self) -> None:
+        if self._process is not None:
+            return
+        ctx = multiprocessing.get_context("spawn")
+        self._commands, child_commands = ctx.Pipe()
+        out_read, out_write = ctx.Pipe(duplex=False)
+        self._process = ctx.Process(target=_engine_main, name="clearfield-engine",
+                                    args=(self.settings, child_commands, out_write),
+                                    daemon=True)
+        self._process.start()
+        out_write.close()
+        self._reader = threading.Thread(target=self._read, args=(out_read,), daemon=True,
+                                        name="clearfield-engine-reader")
+        self._reader.start()
+        if not self._ready.wait(60):
+            raise EngineError("the engine process did not start within 60 s")
+
+    def stop(self) -> None:
+        if self._process is None:
+            return
+        try:
+            with self._lock:
+                self._commands.send(("stop", (), {}))
+                if self._commands.poll(30):
+                    self._commands.recv()
+        except (BrokenPipeError, EOFError, OSError):
+            pass
+        self._process.join(timeout=30)
+        if self._process.is_alive():
+            self._process.terminate()
+        self._process = None
+
+    def _read(self, out) -> None:
+        while True:
+            try:
+                message = out.recv()
+            except (EOFError, OSError):
+                break
+            kind = message[0]
+            if kind == "frame":
+                self.hub.publish(message[1])
+            elif kind == "state":
+                _, version, state, text = message
+                self._state = (version, state, text)
+                for listener in list(self.listeners):
+                    listener(version)
+            elif kind == "ready":
+                self.viser_port = message[1]
+                self._ready.set()
+
+    def _call(self, name: str, *args, **kwargs):
+        with self._lock:  # one command at a time, each with its own answer
+            if self._process is None or not self._process.is_alive():
+                raise EngineError("the engine process is not running")
+            try:
+                self._commands.send((name, args, kwargs))
+                reply = self._commands.recv()
+            except (BrokenPipeError, EOFError, OSError) as error:
+                raise EngineError(f"the engine process went away: {error}") from error
+        if reply[0] == "error":
+            log.debug("engine: %s", reply[2])
+            raise reply[1]
+        return reply[1]
+
+    def __getattr__(self, name: str):
+        if name in COMMANDS:
+            return lambda *args, **kwargs: self._call(name, *args, **kwargs)
+        raise AttributeError(name)
+
+    def state(self) -> dict:
+        return self._state[1] if self._state else self._call("state")
+
+    def state_json(self) -> tuple[int, str]:
+        if self._state is None:
+            import json
+            return 0, json.dumps({"type": "state", "state": self._call("state")})
+        return self._state[0], self._state[2]
