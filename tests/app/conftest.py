@@ -43,13 +43,14 @@ def wait_for(condition: Callable[[], object], timeout_s: float = 60.0, what: str
 
 
 class LiveServer(ServerThread):
-    """The app under uvicorn in a thread, on a free loopback port."""
+    """The app as `clearfield serve` runs it (the trial loop in its engine process), under
+    uvicorn in a thread, on a free loopback port."""
 
     def __init__(self, settings: Settings) -> None:
-        from app.server import create_app
+        from app.serve import build
 
         self.settings = settings
-        self.app = create_app(settings)
+        self.app, _ = build(settings, engine=True)
         super().__init__(self.app)
 
 

@@ -63,6 +63,19 @@ def test_serve_prints_its_address_and_runs_a_trial(tmp_path, token_from_env):
         config = httpx.get(f"{url}/api/config", headers=auth).json()
         assert config["viser_url"] == f"http://HOST:{viser_port}/"
         assert httpx.get(f"http://127.0.0.1:{viser_port}/").status_code == 200  # the 3D view
+        # Decisions cross into the engine process and its refusals come back as they were.
+        assert httpx.post(f"{url}/api/proposals/nope/approve", headers=auth).status_code == 404
+        def proposal():
+            r = httpx.get(f"{url}/api/proposals/current", headers=auth)
+            return r.json() if r.status_code == 200 else None
+        pid = wait_for(proposal, 60, "a proposal")["id"]
+        first = httpx.post(f"{url}/api/proposals/{pid}/approve", headers=auth).json()
+        again = httpx.post(f"{url}/api/proposals/{pid}/approve", headers=auth).json()
+        assert first["changed"] is True and again["changed"] is False
+        stop = httpx.post(f"{url}/api/abort", headers=auth).json()
+        assert stop["aborted"] is True and stop["proposal_id"] == pid
+        late = httpx.post(f"{url}/api/proposals/{pid}/veto", headers=auth)
+        assert late.status_code == 409 and "aborted" in late.json()["detail"]
     finally:
         process.send_signal(signal.SIGINT)
         output, _ = process.communicate(timeout=30)
