@@ -50,6 +50,7 @@ class _Decisions:
 
     def __init__(self, api: httpx.Client) -> None:
         self.api, self.approved = api, set()
+        self.since = 0.0  # proposals made before this (wall clock, s) are not timed
         self.shown_ms: list[float] = []
         self.hold_ms: list[float] = []
 
@@ -60,7 +61,7 @@ class _Decisions:
                 continue
             made = [e for e in self.api.get("/api/events?limit=5000").json()
                     if e["kind"] == "proposal" and e["proposal_id"] == pid]
-            if made and at_ms is not None:
+            if made and at_ms is not None and made[0]["at"] >= self.since:
                 self.shown_ms.append(at_ms - 1000.0 * made[0]["at"])
             self.api.post(f"/api/proposals/{pid}/approve")
             self.approved.add(pid)
@@ -125,6 +126,10 @@ def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = Tru
                             page.route(f"http://127.0.0.1:{settings.viser_port}/**",
                                        lambda route: route.abort())
                         page.goto(f"{server.url}/#token={token}")
+                        # Proposals made before the page showed its first frame would time
+                        # the page's loading, not the live channel: they are not counted.
+                        page.wait_for_function("document.body.dataset.frames > 0")
+                        decisions.since = time.time()
                         end = time.monotonic() + seconds
                         while time.monotonic() < end:
                             decisions.act(page.evaluate("window.__seen"))
