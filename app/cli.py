@@ -261,6 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench_suction.set_defaults(func=cmd_bench_suction)
     from app.serve import add_parser as add_serve
     add_serve(commands)
+    from app.train import add_parser as add_train
+    add_train(commands)
     return parser
 
 

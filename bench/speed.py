@@ -45,6 +45,36 @@ def pipeline_times(frames: np.ndarray, config: PipelineConfig, repeats: int = 3)
     return row
 
 
+def flow_times(repeats: int = 3) -> dict:
+    """The flow backends alone at the working resolution of a 640x480 input (160x120), ms
+    per frame over a 61-frame stream (median / p95), as the pipeline configures them; the
+    CNN also with 2 torch threads (its default is 1)."""
+    import cv2
+
+    from core.flow import make_flow
+    from core.flow_cnn import CNNParams
+
+    frames = make_clip(ClipSpec("channel", height=480, width=640)).frames
+    grays = [cv2.resize(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY), (160, 120),
+                        interpolation=cv2.INTER_AREA) for f in frames]
+    default = PipelineConfig()
+    cases = {name: (name, default.with_flow(name).flow_params) for name in FLOW_BACKENDS}
+    cases["cnn, 2 threads"] = ("cnn", CNNParams(threads=2))
+    out = {}
+    for label, (name, params) in cases.items():
+        est = make_flow(name, params)
+        n = est.num_frames
+        times = []
+        for rep in range(repeats + 1):
+            for i in range(n - 1, len(grays)):
+                tic = time.perf_counter()
+                est.estimate(grays[i - n + 1:i + 1])
+                if rep:
+                    times.append((time.perf_counter() - tic) * 1e3)
+        out[label] = _stats(times)
+    return out
+
+
 def planner_times(repeats: int = 30) -> dict:
     out = {}
     h, w = 120, 160
@@ -116,6 +146,10 @@ def run(out=None) -> dict:
             cells = " ".join(f"{row[s][0]:5.2f}/{row[s][1]:5.2f}" if s in row else f"{'-':>12}"
                              for s in ("step",) + STAGES)
             print(f"{w}x{h:<4} {flow:>9} {cells} {1e3 / row['step'][0]:9.0f}")
+    print("\n== flow alone at 160x120 (the working resolution of 640x480), ms (median / p95)")
+    for label, ms in flow_times().items():
+        results.setdefault("flow", {})[label] = ms
+        print(f"{label:>16}: {ms[0]:6.2f} / {ms[1]:6.2f}")
     print("\n== planner alone (Algorithm 2), ms (median / p95)")
     for name, row in planner_times().items():
         results["planner"][name] = row

@@ -6,7 +6,8 @@ grayscale uint8 ``(h, w)`` images, oldest first. A flow field is float32 ``(h, w
 channel 0 = motion along columns (x, "dx"), channel 1 = along rows (y, "dy"), in pixels
 per frame, from ``frames[-2]`` to ``frames[-1]``: content at ``(x, y)`` in ``frames[-2]``
 is at ``(x + dx, y + dy)`` in ``frames[-1]`` (OpenCV's convention). Estimators keep no
-state between calls, but a DISFlow reuses one OpenCV object: do not share one between
+state between calls that changes their output, but a DISFlow reuses one OpenCV object
+and a CNNFlow keeps the features of the last frames it saw: do not share one between
 threads.
 """
 
@@ -16,14 +17,19 @@ import abc
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar, Union
 
 import cv2
 import numpy as np
 
+if TYPE_CHECKING:
+    from core.flow_cnn import CNNParams
+
 FlowField = np.ndarray  # float32 (h, w, 2): (dx, dy) px per frame, frames[-2] -> frames[-1]
 
-FLOW_BACKENDS: tuple[str, ...] = ("dis", "farneback", "lk")  # the names make_flow accepts
+# The names make_flow accepts. "cnn" is the learned backend of core.flow_cnn (torch,
+# imported only when that backend computes a flow).
+FLOW_BACKENDS: tuple[str, ...] = ("dis", "farneback", "lk", "cnn")
 
 _MIN_SIDE = 8  # smallest image side (px) any backend accepts
 
@@ -297,13 +303,17 @@ class LucasKanadeFlow(FlowEstimator):
             cv2.copyTo(q, mask, v)
 
 
-_BACKENDS: dict[str, type[FlowEstimator]] = {"dis": DISFlow, "farneback": FarnebackFlow,
-                                              "lk": LucasKanadeFlow}
+def _registry() -> tuple[dict[str, type[FlowEstimator]], dict[str, type]]:
+    """Backend classes and their parameter classes by name. core.flow_cnn is imported here,
+    not at the top: it imports this module (it imports no torch itself)."""
+    from core.flow_cnn import CNNFlow, CNNParams
+
+    return ({"dis": DISFlow, "farneback": FarnebackFlow, "lk": LucasKanadeFlow, "cnn": CNNFlow},
+            {"dis": DISParams, "farneback": FarnebackParams, "lk": LucasKanadeParams,
+             "cnn": CNNParams})
 
 
-FlowParams = DISParams | FarnebackParams | LucasKanadeParams
-_PARAMS: dict[str, type] = {"dis": DISParams, "farneback": FarnebackParams,
-                            "lk": LucasKanadeParams}
+FlowParams = Union[DISParams, FarnebackParams, LucasKanadeParams, "CNNParams"]  # noqa: UP007
 
 
 def check_flow_params(name: str, params: FlowParams | None) -> None:
@@ -311,8 +321,9 @@ def check_flow_params(name: str, params: FlowParams | None) -> None:
     if name not in FLOW_BACKENDS:
         raise ValueError(f"Unknown flow backend {name!r}; known backends: "
                          f"{', '.join(FLOW_BACKENDS)}.")
-    if params is not None and not isinstance(params, _PARAMS[name]):
-        raise ValueError(f"Flow backend {name!r} takes {_PARAMS[name].__name__}, "
+    kinds = _registry()[1]
+    if params is not None and not isinstance(params, kinds[name]):
+        raise ValueError(f"Flow backend {name!r} takes {kinds[name].__name__}, "
                          f"got {type(params).__name__}.")
 
 
@@ -327,7 +338,8 @@ def make_flow(name: str, params: FlowParams | None = None) -> FlowEstimator:
         ValueError: If ``name`` is unknown or ``params`` belong to another backend.
     """
     check_flow_params(name, params)
-    return _BACKENDS[name]() if params is None else _BACKENDS[name](params)
+    backend = _registry()[0][name]
+    return backend() if params is None else backend(params)
 
 
 def texture_strength(image: np.ndarray, block_px: int = 5) -> np.ndarray:

@@ -28,6 +28,8 @@ from core.flow import (
 SAMPLES = Path(__file__).resolve().parents[2].parent / "shared" / "flow-samples"
 CHAIRS = ("0000000", "0000002", "0000004", "0000006")
 MARGIN = 16  # px of border excluded when checking a global translation
+# The classical two-frame backends; the learned one (three frames) has tests/core/test_flow_cnn.py.
+CLASSICAL = ("dis", "farneback", "lk")
 
 
 def textured(h: int = 120, w: int = 160, seed: int = 0, sigma: float = 2.0) -> np.ndarray:
@@ -46,14 +48,14 @@ def shifted(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
                           borderMode=cv2.BORDER_REFLECT)
 
 
-@pytest.fixture(scope="module", params=FLOW_BACKENDS)
+@pytest.fixture(scope="module", params=CLASSICAL)
 def estimator(request: pytest.FixtureRequest) -> FlowEstimator:
     return make_flow(request.param)
 
 
 def test_backends_registry() -> None:
     classes = {"dis": DISFlow, "farneback": FarnebackFlow, "lk": LucasKanadeFlow}
-    assert FLOW_BACKENDS[:3] == tuple(classes)
+    assert FLOW_BACKENDS == (*classes, "cnn") and CLASSICAL == tuple(classes)
     for name in classes:
         est = make_flow(name)
         assert isinstance(est, classes[name])
@@ -254,7 +256,7 @@ def chairs() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     return pairs
 
 
-@pytest.mark.parametrize("name", FLOW_BACKENDS)
+@pytest.mark.parametrize("name", CLASSICAL)
 def test_chairs_epe_beats_zero_flow(chairs: list, name: str) -> None:
     est = CHAIRS_ESTIMATORS[name]()
     epe = np.mean([flow_magnitude(est.estimate([a, b]) - gt).mean() for a, b, gt in chairs])

@@ -1,0 +1,63 @@
+"""`clearfield train flow` end to end, at a test size; `eval --flow cnn` with its output."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from core.flow_cnn import CNNFlow, CNNParams
+from sim.clips import ClipSpec, make_clip, write_clip
+
+TINY = ["--batch", "2", "--height", "32", "--width", "48", "--val-samples", "2"]
+
+
+def test_train_flow_steps_writes_loadable_weights(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "w" / "flow.pt"
+    assert main(["train", "flow", "--steps", "3", "--seed", "4", "--out", str(out), *TINY]) == 0
+    captured = capsys.readouterr()
+    assert "3 steps" in captured.out and "validation" in captured.err  # the progress bar
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["steps"] == 3 and meta["seed"] == 4 and meta["commit"]
+    assert meta["command"].startswith("clearfield train flow")
+    assert np.isfinite(meta["validation_epe_px"])
+    frames = [np.full((40, 56), v, np.uint8) for v in (90, 100, 110)]
+    flow = CNNFlow(CNNParams(weights=str(out))).estimate(frames)
+    assert flow.shape == (40, 56, 2) and np.isfinite(flow).all()
+
+
+def test_train_flow_steps_are_reproducible(tmp_path: Path) -> None:
+    import torch
+
+    paths = [tmp_path / f"{k}.pt" for k in range(2)]
+    for path in paths:
+        assert main(["train", "flow", "--steps", "2", "--out", str(path), *TINY]) == 0
+    a, b = (torch.load(p, weights_only=True) for p in paths)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_train_flow_minutes_budget(tmp_path: Path) -> None:
+    out = tmp_path / "flow.pt"
+    assert main(["train", "flow", "--minutes", "0.05", "--out", str(out), *TINY]) == 0
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["steps"] >= 1 and meta["seconds"] < 30
+
+
+def test_train_flow_refuses_bad_sizes(tmp_path: Path, capsys) -> None:
+    code = main(["train", "flow", "--steps", "1", "--height", "30", "--out",
+                 str(tmp_path / "x.pt")])
+    assert code == 2 and "multiples of 8" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_eval_with_the_shipped_cnn(tmp_path: Path, capsys) -> None:
+    clip = tmp_path / "clip"
+    write_clip(make_clip(ClipSpec("channel", frames=20, height=240, width=320, seed=11)), clip)
+    code = main(["eval", str(clip / "frames"), "--truth", str(clip / "truth.npz"),
+                 "--flow", "cnn", "--json"])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["mean_iou"] > 0.3
