@@ -1,4 +1,4 @@
-"""`python -m bench [speed|detect|all]`: ClearField's benchmark tables.
+"""`python -m bench [NAME|all]`: ClearField's benchmark tables.
 
 speed  - ms per frame per stage and for Pipeline.step at three input sizes, every
          flow backend; the planner alone on large regions; peak RSS of a 640x480 stream.
@@ -7,6 +7,8 @@ detect - mean and median IoU per scene, backend and preset, pipeline against the
          threshold-only baseline, on the six simulated detection scenes; box plots.
 ablation - the default config's departures from the paper, one at a time (clips, seed 5).
 suction- the paper's Table I: ten suction trials at each of the cavity's injection points.
+flow_epe - end-point error of every flow backend: held-out generated triplets, the
+         simulated field, the four FlyingChairs pairs in ../shared/flow-samples/.
 serve  - the supervision app under load: 10 dashboard clients (one slow) and a browser;
          control-loop lateness, frames/s and latency per client, proposal-to-browser time.
 suction_diagnosis - paper-mode trials with one change at a time (not part of all).
@@ -20,7 +22,7 @@ import json
 import sys
 from pathlib import Path
 
-from bench import ablation, detect, serve, sim, speed, suction, suction_diagnosis
+from bench import ablation, detect, flow_epe, serve, sim, speed, suction, suction_diagnosis
 from bench.machine import describe
 
 
@@ -28,14 +30,16 @@ def main() -> int:
     parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("which", nargs="?", default="all",
-                        choices=("speed", "sim", "detect", "ablation", "suction", "serve",
+                        choices=("speed", "sim", "detect", "ablation", "flow_epe", "suction",
+                                 "serve",
                                  "suction_diagnosis", "all"))
     parser.add_argument("--out", type=Path, default=Path("bench-out"))
     args = parser.parse_args()
     print(f"machine: {describe()}\n")
     args.out.mkdir(parents=True, exist_ok=True)
     for name, module in (("speed", speed), ("sim", sim), ("detect", detect),
-                         ("ablation", ablation), ("suction", suction), ("serve", serve)):
+                         ("ablation", ablation), ("flow_epe", flow_epe), ("suction", suction),
+                         ("serve", serve)):
         if args.which in (name, "all"):
             results = module.run(args.out)
             (args.out / f"{name}.json").write_text(json.dumps(results, indent=1))
