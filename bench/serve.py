@@ -145,6 +145,8 @@ def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = Tru
                             decisions.act({current.json()["id"]: None})
                         time.sleep(0.05)
                 tick_log, slipped_s = supervisor.tick_log_stop()
+                waits_ms = [e["detail"].get("lock_wait_ms") for e in
+                            api.get("/api/events?limit=5000").json() if e["kind"] == "abort"]
                 load = (json.loads(process.communicate(timeout=seconds + 60)[0]) if process
                         else {"clients": []})
                 metrics = api.get(f"/api/trials/{trial['id']}").json()["metrics"]
@@ -177,6 +179,7 @@ def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = Tru
         "latency_ms_p99_all": _pct(every_latency, 99),
         "proposal_to_browser_ms": decisions.shown_ms,
         "abort_hold_ms": decisions.hold_ms,
+        "abort_lock_wait_ms": [w for w in waits_ms if w is not None],
         "slipped_s": slipped_s,
         "browser_frames": frames_in_browser,
         "published_frames": supervisor.hub.published,  # as the web server received them
@@ -212,7 +215,8 @@ def _print(r: dict) -> None:
     if r["abort_hold_ms"]:
         print(f"  abort -> arm holding (the API's own timing): median "
               f"{np.median(r['abort_hold_ms']):.1f} ms, max {max(r['abort_hold_ms']):.1f} ms "
-              f"over {len(r['abort_hold_ms'])} aborts")
+              f"over {len(r['abort_hold_ms'])} aborts, of which waiting for the tick in "
+              f"progress: median {np.median(r['abort_lock_wait_ms']):.1f} ms")
     print(f"  the simulation fell {r['slipped_s']:.1f} s behind real time")
     print(f"  frames published {r['published_frames']}, drawn by the browser "
           f"{r['browser_frames']}")
