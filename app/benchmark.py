@@ -1,8 +1,10 @@
 """The detection benchmark (the paper's Fig. 5): IoU of the pipeline against threshold-only
-detection on the six simulated detection scenes, per flow backend."""
+detection on the six simulated detection scenes, per flow backend and per kind of HMM
+evidence (the paper's threshold, or the learned observation model of core.observation)."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 
@@ -13,7 +15,8 @@ from core import PipelineConfig
 from sim.field import SurgicalField
 from sim.scenes import DETECTION_SCENES
 
-__all__ = ["BENCH_FRAMES", "BENCH_SEEDS", "box_plot", "run_detection_benchmark", "table"]
+__all__ = ["BENCH_FRAMES", "BENCH_SEEDS", "box_plot", "run_detection_benchmark", "table",
+           "variant"]
 
 BENCH_FRAMES = 61  # as the paper's simulated scenes
 BENCH_SEEDS = {name: 1000 + i for i, name in enumerate(DETECTION_SCENES)}  # fixed, not tuned on
@@ -30,14 +33,22 @@ def scene_frames(scene: str, frames: int = BENCH_FRAMES) -> tuple[list, dict]:
     return images, truth
 
 
+def variant(flow: str, observation: str) -> str:
+    """The label of a backend and evidence pair: "dis", or "dis+learned"."""
+    return flow if observation == "threshold" else f"{flow}+{observation}"
+
+
 def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None = None,
                             scenes: Sequence[str] = DETECTION_SCENES,
                             frames: int = BENCH_FRAMES,
-                            on_step: Callable[[str], None] | None = None) -> dict:
-    """Score every scene with every flow backend; returns {"rows": [...], "per_frame": {...}}.
+                            on_step: Callable[[str], None] | None = None,
+                            observations: Sequence[str] = ("threshold",)) -> dict:
+    """Score every scene with every flow backend and every kind of HMM evidence;
+    returns {"rows": [...], "per_frame": {...}}.
 
-    Each row holds scene, flow, method, mean_iou, median_iou and frames; per_frame maps
-    "scene/flow/method" to the list of per-frame IoUs (for the box plot).
+    Each row holds scene, flow, observation, method, mean_iou, median_iou and frames;
+    per_frame maps "scene/variant/method" to the list of per-frame IoUs (for the box
+    plot), variant as `variant` writes it.
     """
     config = config or PipelineConfig()
     rows, per_frame = [], {}
@@ -45,36 +56,44 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
     for scene in scenes:
         images, truth = scene_frames(scene, frames)
         for flow in flows:
-            scores = score_stream(images, truth, config.with_flow(flow), METHODS)
-            for method in METHODS:
-                values = np.array([scores[method][t] for t in sorted(scores[method])])
-                rows.append({"scene": scene, "flow": flow, "method": method,
-                             "mean_iou": float(values.mean()),
-                             "median_iou": float(np.median(values)), "frames": len(values)})
-                per_frame[f"{scene}/{flow}/{method}"] = values.tolist()
-            if on_step:
-                on_step(f"{scene}/{flow}")
+            for observation in observations:
+                run = dataclasses.replace(config.with_flow(flow), observation=observation)
+                scores = score_stream(images, truth, run, METHODS)
+                label = variant(flow, observation)
+                for method in METHODS:
+                    values = np.array([scores[method][t] for t in sorted(scores[method])])
+                    rows.append({"scene": scene, "flow": flow, "observation": observation,
+                                 "method": method, "mean_iou": float(values.mean()),
+                                 "median_iou": float(np.median(values)),
+                                 "frames": len(values)})
+                    per_frame[f"{scene}/{label}/{method}"] = values.tolist()
+                if on_step:
+                    on_step(f"{scene}/{label}")
     return {"rows": rows, "per_frame": per_frame, "seconds": time.perf_counter() - tic,
             "seeds": BENCH_SEEDS, "frames": frames}
+
+
+def _label(row: dict) -> str:
+    return variant(row["flow"], row.get("observation", "threshold"))
 
 
 def table(rows: list[dict]) -> str:
     """A readable table: one line per scene and backend, pipeline and threshold side by side,
     then the mean over scenes per backend."""
-    index = {(r["scene"], r["flow"], r["method"]): r for r in rows}
+    index = {(r["scene"], _label(r), r["method"]): r for r in rows}
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
-    flows = list(dict.fromkeys(r["flow"] for r in rows))
-    lines = [f"{'scene':>15} {'flow':>9} {'pipeline mean/median':>22} "
+    flows = list(dict.fromkeys(_label(r) for r in rows))
+    lines = [f"{'scene':>15} {'flow':>16} {'pipeline mean/median':>22} "
              f"{'threshold mean/median':>22}"]
     for scene in scenes:
         for flow in flows:
             p, t = index[(scene, flow, "pipeline")], index[(scene, flow, "threshold")]
-            lines.append(f"{scene:>15} {flow:>9} {p['mean_iou']:12.3f} / {p['median_iou']:.3f}"
+            lines.append(f"{scene:>15} {flow:>16} {p['mean_iou']:12.3f} / {p['median_iou']:.3f}"
                          f" {t['mean_iou']:12.3f} / {t['median_iou']:.3f}")
     for flow in flows:
         p = np.mean([index[(s, flow, "pipeline")]["mean_iou"] for s in scenes])
         t = np.mean([index[(s, flow, "threshold")]["mean_iou"] for s in scenes])
-        lines.append(f"{'all scenes':>15} {flow:>9} {p:12.3f}{'':8} {t:12.3f}")
+        lines.append(f"{'all scenes':>15} {flow:>16} {p:12.3f}{'':8} {t:12.3f}")
     return "\n".join(lines)
 
 
@@ -87,7 +106,7 @@ def box_plot(result: dict, path) -> None:
 
     rows = result["rows"]
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
-    flows = list(dict.fromkeys(r["flow"] for r in rows))
+    flows = list(dict.fromkeys(_label(r) for r in rows))
     fig, axes = plt.subplots(1, len(flows), figsize=(5.5 * len(flows), 4.2), squeeze=False,
                              sharey=True)
     colours = {"pipeline": "#2f6fb0", "threshold": "#c8553d"}

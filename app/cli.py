@@ -16,6 +16,7 @@ from app.progress import Progress
 from app.video import InputError, VideoSource, VideoWriter
 from core import FrameResult, Pipeline, PipelineConfig
 from core.flow import FLOW_BACKENDS
+from core.pipeline import OBSERVATIONS
 
 __all__ = ["main"]
 
@@ -153,9 +154,12 @@ def cmd_bench_detect(args: argparse.Namespace) -> int:
     if args.frames < 2:
         raise InputError(f"--frames must be at least 2, got {args.frames}")
     config = PipelineConfig.paper() if args.preset == "paper" else PipelineConfig()
-    with Progress("bench detect", len(DETECTION_SCENES) * len(flows), unit="runs") as bar:
+    observations = OBSERVATIONS if args.observation == "both" else (args.observation,)
+    runs = len(DETECTION_SCENES) * len(flows) * len(observations)
+    with Progress("bench detect", runs, unit="runs") as bar:
         result = run_detection_benchmark(flows, config, frames=args.frames,
-                                         on_step=lambda _: bar.advance())
+                                         on_step=lambda _: bar.advance(),
+                                         observations=observations)
     print(f"Detection IoU, {result['frames']} frames a scene at 640x480, preset {args.preset}, "
           f"{result['seconds']:.0f} s")
     print(table(result["rows"]))
@@ -246,6 +250,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench_detect.add_argument("--preset", choices=("default", "paper"), default="default")
     bench_detect.add_argument("--frames", type=int, default=61,
                               help="frames a scene (the paper's 61 by default)")
+    bench_detect.add_argument("--observation", choices=("both", *OBSERVATIONS),
+                              default="threshold",
+                              help="the HMM's evidence: the paper's threshold, the learned "
+                                   "observation model, or both side by side")
     bench_detect.add_argument("--plot", type=Path, help="write a box plot (PNG)")
     bench_detect.add_argument("--json", action="store_true", help="end with one JSON line")
     bench_detect.set_defaults(func=cmd_bench_detect)

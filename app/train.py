@@ -1,4 +1,5 @@
-"""`clearfield train flow`: train the learned flow backend (core.flow_cnn) on the simulator.
+"""`clearfield train flow`: train the learned flow backend (core.flow_cnn) on the simulator
+(and `clearfield train observation`, app.train_observation, beside it).
 
 Triplets come from sim.flowdata, generated on the fly (never the benchmark scenes or
 seeds); the loss is the mean end-point error of the 1/8, 1/4 and 1/2 estimates upsampled
@@ -174,3 +175,40 @@ def add_parser(commands) -> None:
     p.add_argument("--width", type=int, default=128, help="training frame width, px")
     p.add_argument("--val-samples", type=int, default=64)
     p.set_defaults(func=_cmd)
+    _add_observation(models)
+
+
+def _cmd_observation(args: argparse.Namespace) -> int:
+    from app.train_observation import train_observation
+
+    command = "clearfield " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else \
+        "clearfield train observation " + shlex.join(
+            [f"--seed={args.seed}", f"--sequences={args.sequences}", f"--frames={args.frames}",
+             f"--out={args.out}"])
+    meta = train_observation(args.out, seed=args.seed, sequences=args.sequences,
+                             frames=args.frames, iterations=args.iterations,
+                             hidden=args.hidden, width=args.width, height=args.height,
+                             command=command, commit=_commit())
+    val = meta["validation"]
+    print(f"{meta['training_samples']} pixels, {meta['iterations']} steps in "
+          f"{meta['seconds']:.0f} s; validation cross-entropy {val['cross_entropy']:.4f}, "
+          f"accuracy {val['accuracy']:.3f}; weights: {args.out}")
+    return 0
+
+
+def _add_observation(models) -> None:
+    from core.observation import SHIPPED_OBSERVATION
+
+    p = models.add_parser("observation", help="the learned observation model "
+                          "(PipelineConfig(observation='learned'), --observation learned)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sequences", type=int, default=10,
+                   help="simulated sequences, the last held out (default 10)")
+    p.add_argument("--frames", type=int, default=45, help="frames a sequence (default 45)")
+    p.add_argument("--iterations", type=int, default=1500, help="full-batch Adam steps")
+    p.add_argument("--hidden", type=int, default=16, help="hidden units")
+    p.add_argument("--width", type=int, default=640, help="simulated frame width, px")
+    p.add_argument("--height", type=int, default=480, help="simulated frame height, px")
+    p.add_argument("--out", type=Path, default=SHIPPED_OBSERVATION,
+                   help=f"weights file (default: the shipped {SHIPPED_OBSERVATION.name})")
+    p.set_defaults(func=_cmd_observation)

@@ -5,6 +5,10 @@ A frame's flow magnitude gives a binary detection z_t = |O_t(p)| > gamma_o
 (Sec. III-A); the filter predicts with the spreading motion model of eq. (9)
 and updates with the detection likelihoods of eq. (8).
 
+Beyond the paper, `update_soft` takes per-pixel likelihoods P(o | b) and P(o | not b) of
+whatever was observed (a learned observation model, core.observation) in place of the two
+constants of a binary detection; `update` is its special case and gives the same numbers.
+
 Eq. (10) gives P(k_t | z_1:t), the probability that at least one neighbour is
 blood, as an inclusion-exclusion sum. Under the paper's own assumption that
 pixels are independent, that sum equals 1 - prod_i (1 - P(q_i)) exactly; this
@@ -18,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["HMMFilter", "HMMParams", "detect", "neighbour_any", "predict", "update"]
+__all__ = ["HMMFilter", "HMMParams", "detect", "neighbour_any", "predict", "update",
+           "update_soft"]
 
 
 @dataclass(frozen=True)
@@ -115,6 +120,29 @@ def update(prior: np.ndarray, z: np.ndarray, params: HMMParams) -> np.ndarray:
     """
     like_blood = np.where(z, params.p_detect_blood, 1.0 - params.p_detect_blood)
     like_clear = np.where(z, params.p_detect_clear, 1.0 - params.p_detect_clear)
+    return update_soft(prior, like_blood, like_clear)
+
+
+def update_soft(prior: np.ndarray, like_blood: np.ndarray, like_clear: np.ndarray
+                ) -> np.ndarray:
+    """Update step with soft evidence: eq. (8) with per-pixel likelihoods.
+
+    With like_blood = P(z | b) and like_clear = P(z | not b) of a binary detection this is
+    `update` exactly. Only their ratio matters, so any common factor (e.g. P(o), as in
+    core.observation.likelihoods) may be left in.
+
+    Args:
+        prior: float32 (h, w) predicted P(p_t = b | o_1:t-1) in [0, 1].
+        like_blood: float (h, w) P(o_t | p_t = b), >= 0 (a scalar broadcasts).
+        like_clear: float (h, w) P(o_t | p_t = not b), >= 0.
+
+    Returns:
+        float32 (h, w) posterior P(p_t = b | o_1:t) in [0, 1].
+
+    Example:
+        >>> float(update_soft(np.full((1, 1), 0.5, np.float32), 3.0, 1.0)[0, 0])
+        0.75
+    """
     num = like_blood * prior
     den = num + like_clear * (1.0 - prior)
     # den == 0 only when both likelihoods of this observation vanish for this
@@ -154,13 +182,32 @@ class HMMFilter:
         Raises ValueError when the detections change shape mid-stream.
         """
         z = np.asarray(z, dtype=bool)
-        if z.ndim != 2:
-            raise ValueError(f"detections must be a 2-D (h, w) mask, got shape {z.shape}")
+        self._start(z.shape, "detections")
+        return self._fuse(update(predict(self.prob, self.params), z, self.params), observed)
+
+    def step_soft(self, like_blood: np.ndarray, like_clear: np.ndarray,
+                  observed: np.ndarray | None = None) -> np.ndarray:
+        """`step` with soft evidence (`update_soft`): float (h, w) likelihoods
+        P(o_t | b) and P(o_t | not b) in place of detections; `observed` as in `step`."""
+        like_blood, like_clear = np.asarray(like_blood), np.asarray(like_clear)
+        if like_blood.shape != like_clear.shape:
+            raise ValueError(f"the two likelihood maps differ in shape: {like_blood.shape} "
+                             f"and {like_clear.shape}")
+        if not (np.all(like_blood >= 0) and np.all(like_clear >= 0)):
+            raise ValueError("likelihoods must be finite and >= 0")
+        self._start(like_blood.shape, "likelihoods")
+        post = update_soft(predict(self.prob, self.params), like_blood, like_clear)
+        return self._fuse(post, observed)
+
+    def _start(self, shape: tuple[int, ...], what: str) -> None:
+        if len(shape) != 2:
+            raise ValueError(f"{what} must be a 2-D (h, w) map, got shape {shape}")
         if self.prob is None:
-            self.prob = np.full(z.shape, self.params.p_initial, np.float32)
-        elif self.prob.shape != z.shape:
-            raise ValueError(f"detections changed shape from {self.prob.shape} to {z.shape}; "
+            self.prob = np.full(shape, self.params.p_initial, np.float32)
+        elif self.prob.shape != shape:
+            raise ValueError(f"{what} changed shape from {self.prob.shape} to {shape}; "
                              "call reset() before a stream of another size")
-        post = update(predict(self.prob, self.params), z, self.params)
+
+    def _fuse(self, post: np.ndarray, observed: np.ndarray | None) -> np.ndarray:
         self.prob = post if observed is None else np.where(observed, post, self.prob)
         return self.prob

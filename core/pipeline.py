@@ -26,10 +26,14 @@ from core.flow import (
     texture_strength,
 )
 from core.hmm import HMMFilter, HMMParams, detect
+from core.observation import ObservationParams, blood_probability, features, likelihoods, \
+    load_model
 from core.planner import PlannerParams, plan_path, trajectory_ready
 from core.region import RegionParams, blood_region
 
-__all__ = ["FrameResult", "Pipeline", "PipelineConfig"]
+__all__ = ["OBSERVATIONS", "FrameResult", "Pipeline", "PipelineConfig"]
+
+OBSERVATIONS = ("threshold", "learned")  # what the HMM observes, PipelineConfig.observation
 
 Pixel = tuple[int, int]  # (row, col)
 
@@ -64,9 +68,16 @@ class PipelineConfig:
     flow_scale: float = 0.25  # working resolution / input resolution, Sec. IV-A: 1/4
     # Beyond the paper: pixels whose texture cannot constrain flow (structure-tensor min
     # eigenvalue below this, core.flow.texture_strength) count as unobserved this frame;
-    # dark, noisy tissue otherwise reads as motion. 0 = off (the paper).
+    # dark, noisy tissue otherwise reads as motion. 0 = off (the paper). Threshold
+    # evidence only: the learned observation reads the texture as one of its features
+    # (on held-out cavity sequences, gating it too cost 0.917 -> 0.871 mean IoU).
     min_texture: float = 4e-4
     hmm: HMMParams = field(default_factory=_default_hmm)  # gamma_o 0.2, Sec. IV-A: 0.45
+    # The HMM's evidence: "threshold", the paper's z = |flow| > gamma_o with eq. (8)'s two
+    # likelihoods; or "learned", beyond the paper, core.observation's per-pixel
+    # P(blood | flow, colour, texture) as soft evidence (its detections are q > 0.5).
+    observation: str = "threshold"
+    observation_params: ObservationParams = field(default_factory=ObservationParams)
     region: RegionParams = field(default_factory=RegionParams)
     age: AgeParams = field(default_factory=AgeParams)
     planner: PlannerParams = field(default_factory=PlannerParams)
@@ -77,6 +88,9 @@ class PipelineConfig:
             raise ValueError(f"flow_scale must lie in (0, 1], got {self.flow_scale}")
         if not self.min_texture >= 0.0:
             raise ValueError(f"min_texture must be >= 0, got {self.min_texture}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got "
+                             f"{self.observation!r}")
 
     def with_flow(self, flow: str, params: FlowParams | None = None) -> PipelineConfig:
         """This configuration with another flow backend: `params`, else this one's own
@@ -101,7 +115,8 @@ class FrameResult:
 
     Attributes:
         probability: float32 (h, w) posterior P(p_t = b) at flow resolution, in [0, 1].
-        detections: bool (h, w) z_t at flow resolution (the threshold-only baseline).
+        detections: bool (h, w) z_t at flow resolution (the threshold-only baseline); with
+            learned evidence, q > 0.5.
         region: bool (h, w) blood region B_t at flow resolution (all False when rejected).
         mask: bool (H, W) B_t at input resolution.
         age: int32 (h, w) age map C_t at flow resolution.
@@ -141,6 +156,8 @@ class Pipeline:
         self.config = config
         self._flow: FlowEstimator = make_flow(config.flow, config.flow_params)
         self._filter = HMMFilter(config.hmm)
+        self._observer = load_model(config.observation_params.weights) \
+            if config.observation == "learned" else None
         self.reset()
 
     def reset(self) -> None:
@@ -204,12 +221,24 @@ class Pipeline:
             prob = np.full((h, w), cfg.hmm.p_initial, np.float32)
             return self._result(prob, np.zeros((h, w), bool), None, None, timings)
 
-        magnitude = flow_magnitude(self._flow.estimate(list(self._frames)))
+        flow = self._flow.estimate(list(self._frames))
         tic = _lap(timings, "flow", tic)
-        z = detect(magnitude, cfg.hmm.gamma_o)
+        texture = None
+        if cfg.min_texture > 0 or self._observer is not None:
+            texture = texture_strength(self._frames[-1])
+        if self._observer is None:
+            z = detect(flow_magnitude(flow), cfg.hmm.gamma_o)
+        else:
+            colour = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA) \
+                if (h, w) != gray.shape else frame
+            feats = features(flow, self._frames[-1], self._frames[-2], colour, texture)
+            q = blood_probability(feats, self._observer)
+            evidence = likelihoods(q, self._observer, cfg.observation_params)
+            z = q > 0.5
+            tic = _lap(timings, "observation", tic)
         observed = None
-        if cfg.min_texture > 0:
-            observed = texture_strength(self._frames[-1]) >= cfg.min_texture
+        if cfg.min_texture > 0 and self._observer is None:
+            observed = texture >= cfg.min_texture
         if ignore is not None and ignore.any():
             # A working pixel is hidden if any of the input pixels it covers is.
             hidden = cv2.resize(ignore.astype(np.uint8) * 255, (w, h),
@@ -217,7 +246,10 @@ class Pipeline:
             observed = ~hidden if observed is None else observed & ~hidden
         if observed is not None:
             z &= observed
-        prob = self._filter.step(z, observed)
+        if self._observer is None:
+            prob = self._filter.step(z, observed)
+        else:
+            prob = self._filter.step_soft(*evidence, observed)
         tic = _lap(timings, "hmm", tic)
         region = blood_region(prob, cfg.region)
         tic = _lap(timings, "region", tic)

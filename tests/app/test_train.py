@@ -61,3 +61,33 @@ def test_eval_with_the_shipped_cnn(tmp_path: Path, capsys) -> None:
     assert code == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["mean_iou"] > 0.3
+
+
+OBS_TINY = ["--sequences", "2", "--frames", "5", "--iterations", "30", "--width", "160",
+            "--height", "120"]
+
+
+def test_train_observation_end_to_end_and_reproducible(tmp_path: Path, capsys) -> None:
+    from core import Pipeline, PipelineConfig
+    from core.observation import ObservationParams, load_model
+
+    paths = [tmp_path / f"obs{k}.npz" for k in range(2)]
+    for path in paths:
+        assert main(["train", "observation", "--seed", "3", "--out", str(path), *OBS_TINY]) == 0
+    assert "validation cross-entropy" in capsys.readouterr().out
+    meta = json.loads(paths[0].with_suffix(".json").read_text())
+    assert meta["command"].startswith("clearfield train observation") and meta["seed"] == 3
+    assert meta["commit"] and 0 < meta["class_prior"] < 1 and meta["iterations"] == 30
+    a, b = (load_model(p) for p in paths)
+    np.testing.assert_array_equal(a.w1, b.w1)
+    config = PipelineConfig(observation="learned",
+                            observation_params=ObservationParams(weights=str(paths[0])))
+    pipeline = Pipeline(config)
+    for v in (90, 100, 110):
+        result = pipeline.step(np.full((120, 160, 3), v, np.uint8))
+    assert 0.0 <= result.probability.min() <= result.probability.max() <= 1.0
+
+
+def test_train_observation_refuses_too_few_sequences(tmp_path: Path, capsys) -> None:
+    code = main(["train", "observation", "--sequences", "1", "--out", str(tmp_path / "o.npz")])
+    assert code == 2 and "at least 2" in capsys.readouterr().err

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from core.hmm import HMMFilter, HMMParams, detect, neighbour_any, predict, update
+from core.hmm import HMMFilter, HMMParams, detect, neighbour_any, predict, update, update_soft
 
 PAPER = HMMParams()
 probabilities = st.floats(0.0, 1.0, allow_nan=False)
@@ -142,3 +142,59 @@ def test_detect_threshold_is_strict_and_nan_is_no_detection():
 def test_bad_parameters_are_refused(kwargs):
     with pytest.raises(ValueError):
         HMMParams(**kwargs)
+
+
+@settings(max_examples=200)
+@given(arrays(np.float32, (5, 6), elements=st.floats(0, 1, width=32)),
+       arrays(bool, (5, 6)), params_strategy)
+def test_soft_update_with_the_two_constants_is_the_binary_update(prior, z, params):
+    like_blood = np.where(z, params.p_detect_blood, 1.0 - params.p_detect_blood)
+    like_clear = np.where(z, params.p_detect_clear, 1.0 - params.p_detect_clear)
+    np.testing.assert_array_equal(update_soft(prior, like_blood, like_clear),
+                                  update(prior, z, params))
+
+
+def test_soft_update_hand_computed_and_common_factor_free():
+    prior = np.array([[0.1, 0.5, 0.5]], np.float32)
+    post = update_soft(prior, np.array([[3.0, 1.0, 0.0]]), np.array([[1.0, 1.0, 2.0]]))
+    np.testing.assert_allclose(post, [[0.3 / (0.3 + 0.9), 0.5, 0.0]], rtol=1e-6)
+    # Only the ratio counts: P(o) may be left in both.
+    np.testing.assert_allclose(update_soft(prior, 7.0 * 3.0, 7.0 * 1.0),
+                               update_soft(prior, 3.0, 1.0), rtol=1e-6)
+    # Both likelihoods zero: no information, the prior stands.
+    np.testing.assert_array_equal(update_soft(prior, 0.0, 0.0), prior)
+
+
+likelihood_maps = arrays(np.float32, (4, 4), elements=st.floats(0, 1e3, width=32))
+
+
+@settings(max_examples=100)
+@given(arrays(np.float32, (4, 4), elements=st.floats(0, 1, width=32)), likelihood_maps,
+       likelihood_maps)
+def test_soft_update_stays_in_unit_interval(prior, like_blood, like_clear):
+    post = update_soft(prior, like_blood, like_clear)
+    assert post.dtype == np.float32
+    assert np.all(np.isfinite(post)) and post.min() >= 0.0 and post.max() <= 1.0
+
+
+@settings(max_examples=30)
+@given(st.lists(arrays(bool, (4, 4)), min_size=1, max_size=10), params_strategy)
+def test_step_soft_with_the_constants_follows_step(zs, params):
+    hard, soft = HMMFilter(params), HMMFilter(params)
+    observed = np.ones((4, 4), bool)
+    observed[0] = False
+    for z in zs:
+        like_blood = np.where(z, params.p_detect_blood, 1.0 - params.p_detect_blood)
+        like_clear = np.where(z, params.p_detect_clear, 1.0 - params.p_detect_clear)
+        np.testing.assert_array_equal(soft.step_soft(like_blood, like_clear, observed),
+                                      hard.step(z, observed))
+
+
+def test_step_soft_refuses_bad_likelihoods():
+    hmm = HMMFilter()
+    with pytest.raises(ValueError, match="differ in shape"):
+        hmm.step_soft(np.ones((3, 3)), np.ones((3, 4)))
+    with pytest.raises(ValueError, match=">= 0"):
+        hmm.step_soft(-np.ones((3, 3)), np.ones((3, 3)))
+    with pytest.raises(ValueError, match="2-D"):
+        hmm.step_soft(np.ones(3), np.ones(3))

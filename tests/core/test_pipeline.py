@@ -156,3 +156,21 @@ def test_texture_gate_leaves_flat_regions_unobserved():
         result = pipeline.step(f)
     assert not result.detections.any()
     np.testing.assert_allclose(result.probability, PipelineConfig().hmm.p_initial)
+
+
+def test_threshold_evidence_is_the_default_and_unknown_evidence_is_refused():
+    assert PipelineConfig().observation == "threshold"
+    assert PipelineConfig.paper().observation == "threshold"
+    with pytest.raises(ValueError, match="observation"):
+        PipelineConfig(observation="oracle")
+
+
+def test_learned_evidence_runs_the_stream_with_the_shipped_model():
+    frames, _ = growing_stream(frames=6)
+    pipeline = Pipeline(PipelineConfig(observation="learned"))
+    for f in frames:
+        result = pipeline.step(f)
+    assert "observation" in result.timings_ms
+    p = result.probability
+    assert p.shape == (60, 80) and p.dtype == np.float32 and 0.0 <= p.min() <= p.max() <= 1.0
+    assert result.detections.dtype == bool and result.detections.shape == (60, 80)

@@ -1,0 +1,183 @@
+"""`clearfield train observation`: fit core.observation's perceptron on simulated sequences.
+
+The sequences are never the benchmark's: the `cavity` scene (none of the six detection
+scenes), each sequence at one of its four injection points with its own look drawn from
+the seed (exposure, vignetting, sensor noise, many or few stains, sometimes a static clamp
+in view), seeds 5000 + 100 * seed + i. Each frame runs through the pipeline's own flow
+(DIS with PipelineConfig()'s parameters at its working resolution) and
+core.observation.features; the label is the ground-truth blood mask at that resolution.
+Every blood pixel and a quarter of the others are kept, then at most `max_samples` of
+them drawn uniformly (the blood fraction is unchanged). The last sequence of the run is
+held out for validation. Full-batch Adam on the cross-entropy in numpy (deterministic for
+a seed), then the weights and a JSON record of how they were made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from app.progress import Progress
+from core import PipelineConfig
+from core.flow import make_flow, texture_strength
+from core.observation import FEATURE_NAMES, ObservationModel, features, save_model
+
+__all__ = ["collect", "fit", "train_observation"]
+
+
+def _scene(rng: np.random.Generator):
+    from sim.scenes import Instrument, Lighting, get_scene
+
+    lighting = Lighting(exposure=float(rng.uniform(0.5, 1.05)),
+                        falloff=float(rng.uniform(0.85, 1.5)),
+                        noise_sigma=float(rng.uniform(2.0, 3.5)))
+    stains = (8, 14) if rng.random() < 0.5 else (3, 6)
+    instruments = ()
+    if rng.random() < 0.4:
+        x0, y0 = rng.uniform(20, 100), rng.uniform(15, 75)
+        x1, y1 = x0 + rng.uniform(-40, 40), y0 + rng.uniform(-30, 30)
+        instruments = (Instrument(((x0, y0, x1, y1, float(rng.uniform(2.0, 5.0))),)),)
+    return dataclasses.replace(get_scene("cavity"), lighting=lighting, stains=stains,
+                               instruments=instruments)
+
+
+def collect(seed: int, sequences: int, frames: int, width: int = 640, height: int = 480,
+            on_frame=None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(features (n, F), labels bool (n,)) per sequence, as the module docstring says."""
+    from sim.field import SurgicalField
+
+    config = PipelineConfig()
+    injections = ("top-left", "top-right", "bottom-left", "bottom-right")
+    h, w = round(height * config.flow_scale), round(width * config.flow_scale)
+    out = []
+    for i in range(sequences):
+        seq_seed = 5000 + 100 * seed + i
+        rng = np.random.default_rng([seq_seed, 3])
+        field = SurgicalField(_scene(rng), injection=injections[int(rng.integers(4))],
+                              seed=seq_seed, width=width, height=height)
+        flow = make_flow(config.flow, config.flow_params)
+        grays, xs, ys = [], [], []
+        for t in range(frames):
+            frame = field.next_frame()
+            colour = cv2.resize(frame.image, (w, h), interpolation=cv2.INTER_AREA)
+            # As Pipeline.step: grey at the input size, then down to the working size.
+            grays.append(cv2.resize(cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY), (w, h),
+                                    interpolation=cv2.INTER_AREA))
+            if len(grays) >= flow.num_frames:
+                recent = grays[-flow.num_frames:]
+                est = flow.estimate(recent)
+                feats = features(est, recent[-1], recent[-2], colour, texture_strength(recent[-1]))
+                label = cv2.resize(frame.mask.astype(np.float32), (w, h),
+                                   interpolation=cv2.INTER_AREA) > 0.5
+                keep = label | (rng.random(label.shape) < 0.25)
+                xs.append(feats[keep])
+                ys.append(label[keep])
+            if on_frame:
+                on_frame(t)
+        out.append((np.concatenate(xs), np.concatenate(ys)))
+    return out
+
+
+def _loss(model_arrays, x, y):
+    w1, b1, w2, b2 = model_arrays
+    hidden = np.tanh(x @ w1 + b1)
+    logit = hidden @ w2 + b2
+    q = 0.5 * (1.0 + np.tanh(0.5 * logit))
+    eps = 1e-7
+    loss = -np.mean(y * np.log(q + eps) + (1 - y) * np.log(1 - q + eps))
+    return loss, hidden, q
+
+
+def fit(x: np.ndarray, y: np.ndarray, seed: int, hidden: int = 16, iterations: int = 1500,
+        lr: float = 0.02, on_step=None) -> tuple[ObservationModel, float]:
+    """Full-batch Adam on the mean cross-entropy; returns (model, final training loss)."""
+    x = x.astype(np.float64)
+    y = y.astype(np.float64)
+    mean, std = x.mean(axis=0), x.std(axis=0) + 1e-6
+    xs = (x - mean) / std
+    rng = np.random.default_rng([seed, 11])
+    f = x.shape[1]
+    arrays = [rng.normal(0, 1 / np.sqrt(f), (f, hidden)), np.zeros(hidden),
+              rng.normal(0, 1 / np.sqrt(hidden), hidden), np.zeros(())]
+    pi = float(y.mean())
+    arrays[3] = np.array(np.log(pi / (1 - pi)))
+    m = [np.zeros_like(a) for a in arrays]
+    v = [np.zeros_like(a) for a in arrays]
+    loss = np.nan
+    for step in range(1, iterations + 1):
+        loss, h, q = _loss(arrays, xs, y)
+        g_logit = (q - y) / len(y)
+        g_w2 = h.T @ g_logit
+        g_b2 = g_logit.sum()
+        g_h = np.outer(g_logit, arrays[2]) * (1 - h ** 2)
+        grads = [xs.T @ g_h, g_h.sum(axis=0), g_w2, np.array(g_b2)]
+        for k, g in enumerate(grads):
+            m[k] = 0.9 * m[k] + 0.1 * g
+            v[k] = 0.999 * v[k] + 0.001 * g ** 2
+            mh, vh = m[k] / (1 - 0.9 ** step), v[k] / (1 - 0.999 ** step)
+            arrays[k] = arrays[k] - lr * mh / (np.sqrt(vh) + 1e-8)
+        if on_step:
+            on_step(step, float(loss))
+    w1, b1, w2, b2 = arrays
+    model = ObservationModel(mean=mean.astype(np.float32), std=std.astype(np.float32),
+                             w1=w1.astype(np.float32), b1=b1.astype(np.float32),
+                             w2=w2.astype(np.float32), b2=float(b2), class_prior=pi)
+    return model, float(loss)
+
+
+def _metrics(model: ObservationModel, x: np.ndarray, y: np.ndarray) -> dict:
+    from core.observation import blood_probability
+
+    q = blood_probability(x.astype(np.float32), model).astype(np.float64)
+    eps = 1e-7
+    loss = -np.mean(y * np.log(q + eps) + (1 - y) * np.log(1 - q + eps))
+    pred = q > 0.5
+    inter, union = np.sum(pred & y), np.sum(pred | y)
+    return {"cross_entropy": round(float(loss), 4),
+            "accuracy": round(float(np.mean(pred == y)), 4),
+            "iou_q_above_half": round(float(inter / max(union, 1)), 4)}
+
+
+def train_observation(out: Path, seed: int = 0, sequences: int = 10, frames: int = 45,
+                      iterations: int = 1500, hidden: int = 16, width: int = 640,
+                      height: int = 480, max_samples: int = 300_000, command: str = "",
+                      commit: str = "unknown",
+                      stream=None) -> dict:
+    """Collect the data, fit, write ``out`` (.npz) and its .json; returns the metadata."""
+    if sequences < 2:
+        raise ValueError(f"--sequences must be at least 2 (one is held out), got {sequences}.")
+    if frames < 3:
+        raise ValueError(f"--frames must be at least 3, got {frames}.")
+    tic = time.perf_counter()
+    with Progress("simulate", sequences * frames, stream=stream) as bar:
+        data = collect(seed, sequences, frames, width, height, lambda _: bar.advance())
+    x = np.concatenate([d[0] for d in data[:-1]])
+    y = np.concatenate([d[1] for d in data[:-1]])
+    if len(y) > max_samples:
+        pick = np.sort(np.random.default_rng([seed, 13]).choice(len(y), max_samples,
+                                                                replace=False))
+        x, y = x[pick], y[pick]
+    sim_s = time.perf_counter() - tic
+    with Progress("train observation", iterations, stream=stream, unit="steps") as bar:
+        def on_step(step: int, loss: float) -> None:
+            bar.label = f"train observation cross-entropy {loss:.4f}"
+            bar.advance()
+
+        model, loss = fit(x, y, seed, hidden=hidden, iterations=iterations, on_step=on_step)
+    meta = {"command": command, "seed": seed, "commit": commit,
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "seconds": round(time.perf_counter() - tic, 1), "simulation_seconds": round(sim_s, 1),
+            "features": list(FEATURE_NAMES), "hidden": hidden, "iterations": iterations,
+            "class_prior": round(model.class_prior, 4), "training_samples": int(len(y)),
+            "training_cross_entropy": round(loss, 4),
+            "validation": _metrics(model, *data[-1]),
+            "data": f"sim cavity scene, randomised look, seeds 5000 + 100 * {seed} + "
+                    f"0..{sequences - 1} (the last held out), {frames} frames at "
+                    f"{width}x{height}, DIS flow as PipelineConfig()"}
+    save_model(model, out, meta)
+    return meta
