@@ -154,7 +154,8 @@ def cmd_bench_detect(args: argparse.Namespace) -> int:
     if args.frames < 2:
         raise InputError(f"--frames must be at least 2, got {args.frames}")
     config = PipelineConfig.paper() if args.preset == "paper" else PipelineConfig()
-    observations = OBSERVATIONS if args.observation == "both" else (args.observation,)
+    observations = OBSERVATIONS if args.observation == "both" else \
+        (config.observation,) if args.observation == "preset" else (args.observation,)
     runs = len(DETECTION_SCENES) * len(flows) * len(observations)
     with Progress("bench detect", runs, unit="runs") as bar:
         result = run_detection_benchmark(flows, config, frames=args.frames,
@@ -250,10 +251,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench_detect.add_argument("--preset", choices=("default", "paper"), default="default")
     bench_detect.add_argument("--frames", type=int, default=61,
                               help="frames a scene (the paper's 61 by default)")
-    bench_detect.add_argument("--observation", choices=("both", *OBSERVATIONS),
-                              default="threshold",
-                              help="the HMM's evidence: the paper's threshold, the learned "
-                                   "observation model, or both side by side")
+    bench_detect.add_argument("--observation", choices=("preset", "both", *OBSERVATIONS),
+                              default="preset",
+                              help="the HMM's evidence: the preset's own (default), the "
+                                   "paper's threshold, the learned observation model, or "
+                                   "both side by side")
     bench_detect.add_argument("--plot", type=Path, help="write a box plot (PNG)")
     bench_detect.add_argument("--json", action="store_true", help="end with one JSON line")
     bench_detect.set_defaults(func=cmd_bench_detect)

@@ -3,9 +3,14 @@
 The sequences are never the benchmark's: the `cavity` scene (none of the six detection
 scenes), each sequence at one of its four injection points with its own look drawn from
 the seed (exposure, vignetting, sensor noise, many or few stains, sometimes a static clamp
-in view), seeds 5000 + 100 * seed + i. Each frame runs through the pipeline's own flow
-(DIS with PipelineConfig()'s parameters at its working resolution) and
-core.observation.features; the label is the ground-truth blood mask at that resolution.
+in view), seeds 5000 + 100 * seed + i. One sequence in three starts with a still pool
+left from before (the cavity filled to a random low level and settled), and half of those
+do not bleed at all. Each frame runs through the pipeline's own flow (DIS with
+PipelineConfig()'s parameters at its working resolution) and core.observation.features;
+the label is *flowing* blood: the ground-truth blood mask where the blood's own image
+motion (the simulator's flow_px) exceeds 0.05 px/frame at the input size, at the working
+resolution. Blood that lies still, as a colour segmenter would find it, is not the
+paper's target (Sec. III-A), and the planner's age map assumes it is not detected.
 Every blood pixel and a quarter of the others are kept, then at most `max_samples` of
 them drawn uniformly (the blood fraction is unchanged). The last sequence of the run is
 held out for validation. Full-batch Adam on the cross-entropy in numpy (deterministic for
@@ -46,6 +51,25 @@ def _scene(rng: np.random.Generator):
                                instruments=instruments)
 
 
+MOVING_PX = 0.05  # blood image motion, px/frame at the input size, that counts as flowing
+
+
+def _still_pool(field, rng: np.random.Generator) -> None:
+    """Replace the field's fluid by a settled pool at a low level, bleeding anew into it
+    (from when the pool has settled) or, half the time, not at all."""
+    from sim.fluid import FluidSim
+
+    terrain = field.terrain_mm
+    still = FluidSim(terrain, field.fluid.params)
+    level = np.percentile(terrain, rng.uniform(8.0, 20.0))
+    still.add_depth(np.clip(level - terrain, 0.0, None))
+    still.step(3.0)
+    if rng.random() < 0.5:
+        for source in field.fluid.sources:
+            still.add_source(dataclasses.replace(source, start_s=still.time_s))
+    field.fluid = still
+
+
 def collect(seed: int, sequences: int, frames: int, width: int = 640, height: int = 480,
             on_frame=None) -> list[tuple[np.ndarray, np.ndarray]]:
     """(features (n, F), labels bool (n,)) per sequence, as the module docstring says."""
@@ -60,6 +84,8 @@ def collect(seed: int, sequences: int, frames: int, width: int = 640, height: in
         rng = np.random.default_rng([seq_seed, 3])
         field = SurgicalField(_scene(rng), injection=injections[int(rng.integers(4))],
                               seed=seq_seed, width=width, height=height)
+        if i % 3 == 1:
+            _still_pool(field, rng)
         flow = make_flow(config.flow, config.flow_params)
         grays, xs, ys = [], [], []
         for t in range(frames):
@@ -72,7 +98,8 @@ def collect(seed: int, sequences: int, frames: int, width: int = 640, height: in
                 recent = grays[-flow.num_frames:]
                 est = flow.estimate(recent)
                 feats = features(est, recent[-1], recent[-2], colour, texture_strength(recent[-1]))
-                label = cv2.resize(frame.mask.astype(np.float32), (w, h),
+                moving = np.hypot(frame.flow_px[..., 0], frame.flow_px[..., 1]) > MOVING_PX
+                label = cv2.resize((frame.mask & moving).astype(np.float32), (w, h),
                                    interpolation=cv2.INTER_AREA) > 0.5
                 keep = label | (rng.random(label.shape) < 0.25)
                 xs.append(feats[keep])

@@ -1,5 +1,7 @@
 """Detection quality on the six simulated scenes (the paper's Fig. 5), every flow backend,
-ClearField's defaults and the paper's settings; the same code as `clearfield bench detect`."""
+ClearField's defaults and the paper's settings; the same code as `clearfield bench detect`.
+With the defaults, DIS also runs with the paper's threshold evidence beside the learned
+observation model, side by side."""
 
 from __future__ import annotations
 
@@ -13,7 +15,14 @@ from core.flow import FLOW_BACKENDS
 def run(out: Path = Path("bench-out")) -> dict:
     results = {}
     for preset, config in (("default", PipelineConfig()), ("paper", PipelineConfig.paper())):
-        result = run_detection_benchmark(list(FLOW_BACKENDS), config)
+        result = run_detection_benchmark(list(FLOW_BACKENDS), config,
+                                         observations=(config.observation,))
+        if preset == "default":
+            other = "threshold" if config.observation == "learned" else "learned"
+            side = run_detection_benchmark(["dis"], config, observations=(other,))
+            result["rows"] += side["rows"]
+            result["per_frame"].update(side["per_frame"])
+            result["seconds"] += side["seconds"]
         print(f"== detection IoU, preset {preset}: 6 scenes x {result['frames']} frames at "
               f"640x480, mean / median over frames ({result['seconds']:.0f} s)")
         print(table(result["rows"]))

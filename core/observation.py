@@ -14,8 +14,11 @@ or computes in well under a millisecond:
     6  log10(texture + 1e-6)                      core.flow.texture_strength
     7  box(|gray_t - gray_t-1|) / 255             temporal difference, 5x5 box
 
-and predicts q = P(b | features), trained (`clearfield train observation`, app.train) on
-simulated sequences with ground-truth blood masks. Each feature is standardised with the
+and predicts q = P(b | features), b meaning *flowing* blood, trained (`clearfield train
+observation`, app.train_observation) on simulated sequences whose labels are the
+ground-truth blood masks where the blood's own image motion exceeds 0.05 px/frame (still
+pools are in the training set and labelled not b). It is trained on DIS flow with
+PipelineConfig()'s parameters; the other backends' flow feeds it uncalibrated. Each feature is standardised with the
 training set's mean and spread, stored with the weights.
 
 From q to the HMM's soft evidence (`likelihoods`): with pi the fraction of blood pixels
@@ -51,11 +54,14 @@ class ObservationParams:
 
     weights: str | None = None  # .npz file; None: the shipped core/weights/observation.npz
     evidence_power: float = 1.0  # exponent on the likelihood ratio (1: as calibrated)
-    # The ratio is clipped to [1/max_ratio, max_ratio]. Chosen, with evidence_power, on
-    # held-out simulated cavity sequences (seeds 5100-5103, never the benchmark's):
-    # pipeline mean IoU 0.931 at (1, 100), 0.917 at (1, 20), 0.926 at (2, 20),
-    # 0.826 at (0.5, 20) with the texture gate, 0.348 at (1, 5).
+    # The ratio is clipped to [1/max_ratio, max_ratio]. Chosen, with evidence_power and
+    # texture_gate, on held-out simulated cavity sequences (seeds 5100-5103, never the
+    # benchmark's), pipeline mean IoU: 0.937 at (1, 100), 0.922 at (1, 20), 0.890 at
+    # (0.5, 100); 0.880 at (1, 100) with the texture gate; the threshold 0.816.
     max_ratio: float = 100.0
+    # Whether PipelineConfig.min_texture's gate applies to learned evidence too (it reads
+    # the texture as a feature of its own).
+    texture_gate: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 < self.evidence_power <= 4.0:

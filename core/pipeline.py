@@ -68,9 +68,8 @@ class PipelineConfig:
     flow_scale: float = 0.25  # working resolution / input resolution, Sec. IV-A: 1/4
     # Beyond the paper: pixels whose texture cannot constrain flow (structure-tensor min
     # eigenvalue below this, core.flow.texture_strength) count as unobserved this frame;
-    # dark, noisy tissue otherwise reads as motion. 0 = off (the paper). Threshold
-    # evidence only: the learned observation reads the texture as one of its features
-    # (on held-out cavity sequences, gating it too cost 0.917 -> 0.871 mean IoU).
+    # dark, noisy tissue otherwise reads as motion. 0 = off (the paper). With learned
+    # evidence only if ObservationParams.texture_gate: the model reads texture itself.
     min_texture: float = 4e-4
     hmm: HMMParams = field(default_factory=_default_hmm)  # gamma_o 0.2, Sec. IV-A: 0.45
     # The HMM's evidence: "threshold", the paper's z = |flow| > gamma_o with eq. (8)'s two
@@ -237,7 +236,8 @@ class Pipeline:
             z = q > 0.5
             tic = _lap(timings, "observation", tic)
         observed = None
-        if cfg.min_texture > 0 and self._observer is None:
+        if cfg.min_texture > 0 and (self._observer is None
+                                    or cfg.observation_params.texture_gate):
             observed = texture >= cfg.min_texture
         if ignore is not None and ignore.any():
             # A working pixel is hidden if any of the input pixels it covers is.

@@ -174,3 +174,17 @@ def test_learned_evidence_runs_the_stream_with_the_shipped_model():
     p = result.probability
     assert p.shape == (60, 80) and p.dtype == np.float32 and 0.0 <= p.min() <= p.max() <= 1.0
     assert result.detections.dtype == bool and result.detections.shape == (60, 80)
+
+
+def test_texture_gate_applies_to_learned_evidence_only_when_asked():
+    from core.observation import ObservationParams
+
+    frames = [np.full((H, W, 3), 120 + 10 * (t % 2), np.uint8) for t in range(4)]
+    free = Pipeline(PipelineConfig(observation="learned"))
+    gated = Pipeline(PipelineConfig(observation="learned",
+                                    observation_params=ObservationParams(texture_gate=True)))
+    for f in frames:
+        a, b = free.step(f), gated.step(f)
+    # Gated, a flat field is never observed: the prior map stays; ungated it is observed.
+    np.testing.assert_allclose(b.probability, PipelineConfig().hmm.p_initial)
+    assert not np.allclose(a.probability, PipelineConfig().hmm.p_initial)
