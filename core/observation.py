@@ -18,8 +18,8 @@ and predicts q = P(b | features), b meaning *flowing* blood, trained (`clearfiel
 observation`, app.train_observation) on simulated sequences whose labels are the
 ground-truth blood masks where the blood's own image motion exceeds 0.05 px/frame (still
 pools are in the training set and labelled not b). It is trained on DIS flow with
-PipelineConfig()'s parameters; the other backends' flow feeds it uncalibrated. Each feature is standardised with the
-training set's mean and spread, stored with the weights.
+PipelineConfig()'s parameters; the other backends' flow feeds it uncalibrated. Each
+feature is standardised with the training set's mean and spread, stored with the weights.
 
 From q to the HMM's soft evidence (`likelihoods`): with pi the fraction of blood pixels
 in the training samples, Bayes' rule gives P(f | b) / P(f) = q / pi and

@@ -26,8 +26,13 @@ from core.flow import (
     texture_strength,
 )
 from core.hmm import HMMFilter, HMMParams, detect
-from core.observation import ObservationParams, blood_probability, features, likelihoods, \
-    load_model
+from core.observation import (
+    ObservationParams,
+    blood_probability,
+    features,
+    likelihoods,
+    load_model,
+)
 from core.planner import PlannerParams, plan_path, trajectory_ready
 from core.region import RegionParams, blood_region
 

@@ -1,4 +1,4 @@
-"""core.observation: the features, the perceptron, the evidence it gives the HMM, the shipped weights."""
+"""core.observation: features, perceptron, the evidence it gives the HMM, shipped weights."""
 
 import json
 
