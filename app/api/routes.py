@@ -69,28 +69,25 @@ def list_trials(supervisor: SupervisorDep) -> list[dict]:
     return supervisor.trials()
 
 
+def _or_404(found: dict | None, what: str) -> dict:
+    if found is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, what)
+    return found
+
+
 @router.get("/trials/{trial_id}", dependencies=[Reader], tags=["trials"])
 def get_trial(trial_id: str, supervisor: SupervisorDep) -> dict:
-    found = supervisor.trial_status(trial_id)
-    if found is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no trial {trial_id!r}")
-    return found
+    return _or_404(supervisor.trial_status(trial_id), f"no trial {trial_id!r}")
 
 
 @router.get("/proposals/current", dependencies=[Reader], tags=["proposals"])
 def current_proposal(supervisor: SupervisorDep) -> dict:
-    found = supervisor.current_proposal()
-    if found is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, "no proposal is open")
-    return found
+    return _or_404(supervisor.current_proposal(), "no proposal is open")
 
 
 @router.get("/proposals/{proposal_id}", dependencies=[Reader], tags=["proposals"])
 def get_proposal(proposal_id: str, supervisor: SupervisorDep) -> dict:
-    found = supervisor.proposal(proposal_id)
-    if found is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no proposal {proposal_id!r}")
-    return found
+    return _or_404(supervisor.proposal(proposal_id), f"no proposal {proposal_id!r}")
 
 
 @router.post("/proposals/{proposal_id}/approve", response_model=Decided,

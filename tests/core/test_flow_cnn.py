@@ -21,25 +21,12 @@ from core.flow_cnn import (
     load_weights,
     save_weights,
 )
+from tests.core.test_flow import shifted, textured
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLES = ROOT.parent / "shared" / "flow-samples"
 CHAIRS = ("0000000", "0000002", "0000004", "0000006")
 MARGIN = 16
-
-
-def textured(h: int = 120, w: int = 160, seed: int = 0, sigma: float = 2.0) -> np.ndarray:
-    """Smoothed uniform noise stretched to 0..255, uint8 (h, w)."""
-    rng = np.random.default_rng(seed)
-    img = cv2.GaussianBlur(rng.uniform(0.0, 255.0, (h, w)).astype(np.float32), (0, 0), sigma)
-    lo, hi = float(img.min()), float(img.max())
-    return np.round((img - lo) * (255.0 / max(hi - lo, 1e-6))).astype(np.uint8)
-
-
-def shifted(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
-    m = np.float32([[1.0, 0.0, dx], [0.0, 1.0, dy]])
-    return cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REFLECT)
 
 
 @pytest.fixture(scope="module")
