@@ -65,9 +65,9 @@ def _engine_main(settings: Settings, commands, out) -> None:  # pragma: no cover
     supervisor = Supervisor(Store(settings.db_path), _PipeHub(locked), settings.expiry_s,
                             settings.cooldown_s, view=view)
 
-    def on_state(version: int) -> None:
-        _, state, text = supervisor._state
-        locked.send(("state", version, state, text))
+    def on_state(version: int) -> None:  # called under the supervisor's lock
+        _, text = supervisor.state_json()
+        locked.send(("state", version, supervisor.state(), text))
 
     supervisor.listeners.append(on_state)
     supervisor.start()
