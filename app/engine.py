@@ -40,10 +40,9 @@ class _PipeHub:
     """The engine's side of the FrameHub: every packet goes to the server, once."""
 
     def __init__(self, out) -> None:
-        self.out, self.published = out, 0
+        self.out = out
 
     def publish(self, packet) -> None:
-        self.published += 1
         self.out.send(("frame", packet))
 
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.frames import FrameHub, encode_packet
+from app.settings import Settings
 from app.store import Store
 from app.workflow import (
     Conflict,
@@ -121,8 +122,9 @@ class Supervisor:
         view_period_s: how often the 3D view is updated.
     """
 
-    def __init__(self, store: Store, hub: FrameHub, expiry_s: float = 30.0,
-                 cooldown_s: float = 2.0, view=None, view_period_s: float = 1 / 15) -> None:
+    def __init__(self, store: Store, hub: FrameHub, expiry_s: float = Settings.expiry_s,
+                 cooldown_s: float = Settings.cooldown_s, view=None,
+                 view_period_s: float = 1 / 15) -> None:
         self.store, self.hub = store, hub
         self.expiry_s, self.cooldown_s = expiry_s, cooldown_s
         self.view, self.view_period_s = view, view_period_s
@@ -163,20 +165,18 @@ class Supervisor:
         """Start a trial, replacing the running one. Returns its id."""
         request.validate()
         trial_id = uuid.uuid4().hex[:10]
-        config = request.trial_config()
-        trial_box: dict = {}
+        config = dataclasses.replace(request.trial_config(), veto_cooldown_s=self.cooldown_s)
+        # Builds the field and the arm (about a second). Nothing is approved until the
+        # surgeon's hook is in place below.
+        trial = Trial(config, hook=lambda proposal: Decision.WAIT)
+        control = trial.control_params  # the step law the proposals' durations follow
         workflow = Supervision(trial_id, self.expiry_s, self.cooldown_s,
                                single_execution=request.mode == "paper",
                                auto_approve=request.auto_approve,
-                               probe_mm=5.0 if request.mode == "paper" else 0.0)
-        config = dataclasses.replace(config, veto_cooldown_s=self.cooldown_s)
-
-        def hook(proposal: Proposal) -> Decision:
-            return self._offer(trial_box["live"], proposal)
-
-        trial = Trial(config, hook)  # builds the field and the arm (about a second)
+                               probe_mm=1000.0 * control.probe_depth_m if control.probe else 0.0,
+                               step_mm=1000.0 * control.step_m, rate_hz=control.rate_hz)
         live = _Live(trial_id, request, trial, workflow)
-        trial_box["live"] = live
+        trial.hook = lambda proposal: self._offer(live, proposal)  # the surgeon's decision
         with self._lock:
             if self._live is not None:
                 self._end_trial(self._live, "aborted", f"replaced by trial {trial_id}")
@@ -239,18 +239,12 @@ class Supervisor:
                     "arm": _arm_state(live.trial)}
 
     # -- reading --------------------------------------------------------------------------
-    @property
-    def live_id(self) -> str | None:
-        live = self._live
-        return live.id if live else None
-
     def proposal(self, proposal_id: str) -> dict | None:
         with self._lock:
             live = self._live
             if live is not None and proposal_id in live.workflow.proposals:
                 return _proposal_view(live.workflow.proposals[proposal_id], live.trial.time_s)
-        stored = self.store.proposal(proposal_id)
-        return stored
+        return self.store.proposal(proposal_id)
 
     def current_proposal(self) -> dict | None:
         with self._lock:
@@ -434,7 +428,7 @@ class Supervisor:
         record = live.workflow.current
         if record is not None:
             extra["proposal"] = {"id": record.id, "status": str(record.status),
-                                 "path_px": np.asarray(record.path_px).astype(int).tolist()}
+                                 "path_px": record.path_px_list}
         return frame.image, layers, frame.time_s, extra
 
     def _publish(self, image, layers, time_s, extra) -> None:
@@ -458,8 +452,7 @@ class Supervisor:
             if event.kind == "proposal":
                 record = live.workflow.proposals[event.proposal_id]
                 self.store.put_proposal(live.id, record.summary(event.time_s),
-                                        np.asarray(record.path_px).tolist(),
-                                        np.round(record.path_world_mm, 3).tolist())
+                                        record.path_px_list, record.path_world_mm_list)
             seq = self.store.add_event(live.id, event.kind, event.time_s, event.proposal_id,
                                        event.actor, event.detail)
             self.last_event_seq = seq
@@ -499,8 +492,8 @@ def _arm_state(trial: Trial) -> dict:
 
 
 def _proposal_view(record: ProposalRecord, now_s: float) -> dict:
-    return {**record.summary(now_s), "path_px": np.asarray(record.path_px).tolist(),
-            "path_world_mm": np.round(record.path_world_mm, 3).tolist(),
+    return {**record.summary(now_s), "path_px": record.path_px_list,
+            "path_world_mm": record.path_world_mm_list,
             "decided_s": record.decided_s, "decided_by": record.decided_by}
 
 

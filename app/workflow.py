@@ -17,6 +17,7 @@ before it lets the trial act on the change.
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,6 +84,16 @@ class ProposalRecord:
     reason: str | None = None
     decided_s: float | None = None
     decided_by: str | None = None
+
+    @functools.cached_property
+    def path_px_list(self) -> list[list[int]]:
+        """The 2D path as JSON-ready lists (made once: the feed sends it every frame)."""
+        return np.asarray(self.path_px).astype(int).tolist()
+
+    @functools.cached_property
+    def path_world_mm_list(self) -> list[list[float]]:
+        """The 3D path as JSON-ready lists, to the micrometre."""
+        return np.round(self.path_world_mm, 3).tolist()
 
     @property
     def length_mm(self) -> float:
