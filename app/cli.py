@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from app.evaluation import METHODS, score_stream
-from app.overlay import draw_overlay
-from app.progress import Progress
-from app.video import InputError, VideoSource, VideoWriter
+from app.io.overlay import draw_overlay
+from app.io.progress import Progress
+from app.io.video import InputError, VideoSource, VideoWriter
+from app.lab.evaluation import METHODS, score_stream
 from core import FrameResult, Pipeline, PipelineConfig
 from core.flow import FLOW_BACKENDS
 from core.pipeline import OBSERVATIONS
@@ -147,7 +147,7 @@ def cmd_sim_export(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_detect(args: argparse.Namespace) -> int:
-    from app.benchmark import box_plot, run_detection_benchmark, table
+    from app.lab.detect_bench import box_plot, run_detection_benchmark, table
     from sim.scenes import DETECTION_SCENES
 
     flows = list(FLOW_BACKENDS) if args.flow == "all" else [args.flow]
@@ -174,25 +174,46 @@ def cmd_bench_detect(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_suction(args: argparse.Namespace) -> int:
-    from app.suction_bench import INJECTIONS, run_suction_benchmark, table
+    import dataclasses
+
+    from app.lab.suction_bench import INJECTIONS, run_suction_benchmark, table
 
     if args.trials < 1:
         raise InputError(f"--trials must be at least 1, got {args.trials}")
+    from app.lab.suction_bench import BENCH_CONFIG
+
     modes = ["paper", "closed-loop"] if args.mode == "both" else [args.mode]
+    error_deg, error_mm = _calibration_error(args.calibration_error)
+    base = dataclasses.replace(BENCH_CONFIG, depth=args.depth, calibration_error_deg=error_deg,
+                               calibration_error_mm=error_mm)
     with Progress("bench suction", args.trials * len(modes) * len(INJECTIONS),
                   unit="trials") as bar:
-        result = run_suction_benchmark(args.trials, modes,
+        result = run_suction_benchmark(args.trials, modes, base=base,
                                        on_trial=lambda *_: bar.advance())
-    print(f"Suction trials in the simulated cavity, {args.trials} a point and mode, "
-          f"mean +- sd ({result['seconds']:.0f} s)")
+    print(f"Suction trials in the simulated cavity, {args.trials} a point and mode, depth "
+          f"{args.depth}, calibration error {error_deg:g} deg / {error_mm:g} mm, mean +- sd "
+          f"({result['seconds']:.0f} s)")
     print(table(result["rows"]))
     if args.json:
         print(json.dumps({"trials": args.trials, "rows": result["rows"]}))
     return 0
 
 
+def _calibration_error(text: str) -> tuple[float, float]:
+    """'DEG,MM' -> (deg, mm), both >= 0."""
+    try:
+        deg, mm = (float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"--calibration-error takes DEG,MM (for example 2,2), got {text!r}") \
+            from None
+    if not (deg >= 0 and mm >= 0):
+        raise InputError(f"--calibration-error must be >= 0, got {text!r}")
+    return deg, mm
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sim.clips import CLIP_NAMES
+    from sim.world import DEPTH_SOURCES
 
     parser = argparse.ArgumentParser(prog="clearfield", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -265,13 +286,20 @@ def build_parser() -> argparse.ArgumentParser:
     bench_suction.add_argument("--trials", type=int, default=10, help="trials a point and mode")
     bench_suction.add_argument("--mode", choices=("paper", "closed-loop", "both"),
                                default="paper",
-                               help="the paper's single trajectory (default; 10 trials a point "
-                               "take about 6 minutes), ClearField's closed loop, or both")
+                               help="the paper's single trajectory (default), ClearField's "
+                               "closed loop, or both")
+    bench_suction.add_argument("--depth", choices=DEPTH_SOURCES, default="stereo",
+                               help="depth for the 3D goals: SGBM on the simulated stereo pair "
+                               "(default), or the simulator's exact depth (an oracle, for "
+                               "ablation)")
+    bench_suction.add_argument("--calibration-error", default="0,0", metavar="DEG,MM",
+                               help="a deliberate error in the camera-to-arm registration "
+                               "(default 0,0)")
     bench_suction.add_argument("--json", action="store_true", help="end with one JSON line")
     bench_suction.set_defaults(func=cmd_bench_suction)
-    from app.serve import add_parser as add_serve
+    from app.web.serve import add_parser as add_serve
     add_serve(commands)
-    from app.train import add_parser as add_train
+    from app.lab.train import add_parser as add_train
     add_train(commands)
     return parser
 

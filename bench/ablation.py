@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 
-from app.evaluation import score_stream
+from app.lab.evaluation import score_stream
 from core import PipelineConfig
 from core.hmm import HMMParams
 from sim.clips import CLIP_NAMES, ClipSpec, make_clip

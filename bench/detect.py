@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from app.benchmark import box_plot, run_detection_benchmark, table
+from app.lab.detect_bench import box_plot, run_detection_benchmark, table
 from core import PipelineConfig
 from core.flow import FLOW_BACKENDS
 

@@ -34,7 +34,7 @@ from sim.scenes import DETECTION_SCENES
 
 SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "flow-samples"
 CHAIRS = ("0000000", "0000002", "0000004", "0000006")
-FIELD_SEED0 = 7000  # not a benchmark seed (app.benchmark.BENCH_SEEDS: 1000-1005)
+FIELD_SEED0 = 7000  # not a benchmark seed (app.lab.detect_bench.BENCH_SEEDS: 1000-1005)
 
 
 def _pipeline_estimator(name: str):

@@ -20,8 +20,8 @@ import cv2
 import httpx
 import numpy as np
 
-from app.serve import ServerThread, build
-from app.settings import Settings
+from app.web.serve import ServerThread, build
+from app.web.settings import Settings
 
 ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
         "--disable-sync", "--no-first-run", "--use-gl=swiftshader",

@@ -28,8 +28,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from app.serve import ServerThread, build
-from app.settings import Settings
+from app.web.serve import ServerThread, build
+from app.web.settings import Settings
 
 SECONDS = 30.0
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -86,7 +86,7 @@ def run(out_dir: Path, clients: int = 10, browser: bool = True, view: bool = Tru
         seconds: float = SECONDS, engine: bool = True) -> dict:
     """Measure (see the module docstring). `clients`, `browser` and `view` switch the load's
     parts, to tell what costs what; `engine=False` runs the trial loop in the web server's
-    own process instead of its own (app.engine)."""
+    own process instead of its own (app.web.engine)."""
     from playwright.sync_api import sync_playwright
 
     token = secrets.token_urlsafe(24)

@@ -98,7 +98,7 @@ def planner_times(repeats: int = 30) -> dict:
 
 _MEMORY_PROBE = """
 import sys
-from app.video import VideoSource
+from app.io.video import VideoSource
 from core import Pipeline
 
 def status(key):

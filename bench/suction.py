@@ -4,7 +4,7 @@ as `clearfield bench suction`. The closed loop takes about a minute a trial: run
 
 from __future__ import annotations
 
-from app.suction_bench import run_suction_benchmark, table
+from app.lab.suction_bench import run_suction_benchmark, table
 
 
 def run(out=None, trials: int = 10) -> dict:

@@ -19,7 +19,7 @@ import dataclasses
 
 import numpy as np
 
-from app.suction_bench import BENCH_CONFIG, INJECTIONS
+from app.lab.suction_bench import BENCH_CONFIG, INJECTIONS
 from sim.trial import Trial, TrialConfig
 
 SEEDS = (100, 101, 102)
@@ -32,7 +32,7 @@ def _trial(config: TrialConfig) -> dict:
         while not trial.done:
             trial.tick()
             if end_mm is None and trial.proposal is not None:
-                end_mm = trial.proposal.waypoints_world_mm[-1]
+                end_mm = trial.world.base_m_to_world_mm(trial.proposal.waypoints_base_m)[-1]
         metrics = trial.metrics
     offset = None if end_mm is None else float(np.hypot(*(end_mm[:2] - source_mm)))
     return {"suctioned_pct": metrics.liquid_suctioned_pct, "end_to_source_mm": offset,

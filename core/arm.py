@@ -1,9 +1,11 @@
-"""The arm behind a small interface, named as the CRTK conventions dVRK users know.
+"""The arm port: a PSM behind a small interface named as the CRTK conventions dVRK users know.
 
-`sim.psm.SimPSM` implements it on PyBullet; a real dVRK adapter (CRTK over ROS) can
-implement it for hardware. Cartesian positions are tip positions in the arm's base frame
-(the RCM), in metres, as the dVRK reports them; a straight tool's orientation follows from
-its position (see core.kinematics), so `servo_cp` and `move_cp` take positions.
+Reads return the value and the time it was measured, as the dVRK's own client does with
+`extra=True`: `measured_cp() -> (T, t_s)`. Time belongs to the loop's clock, so the port
+has no `tick`. Cartesian positions are tip positions in the arm's base frame (the RCM), in
+metres; a straight tool's orientation follows from its position (see core.kinematics), so
+`servo_cp` and `move_cp` take positions. `sim.world.SimArm` implements it on the simulated
+PSM; a dVRK adapter (CRTK over ROS) implements it for hardware.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ class ArmState:
 
 
 class Arm(abc.ABC):
-    """A PSM as a supervising program sees it.
+    """A PSM as a supervising program sees it (CRTK names).
 
     Commands are refused (ValueError, or core.kinematics.IKError for unreachable targets)
     unless the arm is ENABLED and homed; nothing is clipped silently.
@@ -56,16 +58,16 @@ class Arm(abc.ABC):
         """Move to the home joint positions and mark the arm homed."""
 
     @abc.abstractmethod
-    def measured_js(self) -> np.ndarray:
-        """(3,) measured joint positions: outer yaw (rad), outer pitch (rad), insertion (m)."""
+    def measured_js(self) -> tuple[np.ndarray, float]:
+        """((3,) measured joints: outer yaw (rad), outer pitch (rad), insertion (m), t_s)."""
 
     @abc.abstractmethod
-    def measured_cp(self) -> np.ndarray:
-        """4x4 measured tip pose in the base frame (m)."""
+    def measured_cp(self) -> tuple[np.ndarray, float]:
+        """(4x4 measured tip pose in the base frame (m), the time it was measured (s))."""
 
     @abc.abstractmethod
-    def setpoint_cp(self) -> np.ndarray:
-        """4x4 pose the low-level controller is aiming at."""
+    def setpoint_cp(self) -> tuple[np.ndarray, float]:
+        """(4x4 pose the low-level controller is aiming at, its time (s))."""
 
     @abc.abstractmethod
     def servo_cp(self, position_m: np.ndarray) -> None:

@@ -132,7 +132,7 @@ class TrajectoryController:
     """Drives an arm through the goals of a path, one `tick()` per control period.
 
     The stateful twin of `step_towards`: each tick steps from the arm's *measured* tip
-    position (b_t in eq. 12, `arm.measured_cp()`), so a setpoint is never more than step_m
+    position (b_t in eq. 12, from `arm.measured_cp()`), so a setpoint is never more than step_m
     from where the tip really is, even if the arm lags or is blocked. A goal is reached when
     the measured tip is within reach_m of it. The controller's clock counts ticks: the
     caller calls `tick()` every 1 / rate_hz seconds (no sleeping here).
@@ -196,7 +196,7 @@ class TrajectoryController:
         self._running, self._done, self._aborted, self._fault = True, False, False, None
 
     def _measured(self) -> np.ndarray:
-        return np.asarray(self.arm.measured_cp(), float)[:3, 3].copy()
+        return np.asarray(self.arm.measured_cp()[0], float)[:3, 3].copy()
 
     def tick(self) -> bool:
         """One control period: step towards the current goal and send it with `servo_cp`.

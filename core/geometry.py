@@ -304,7 +304,7 @@ def lift_path(pixels_rc: np.ndarray, depth: np.ndarray, camera: CameraModel,
 
 def stereo_depth(left_bgr: np.ndarray, right_bgr: np.ndarray, camera: CameraModel,
                  baseline: float, num_disparities: int = 64, block_size: int = 5,
-                 min_disparity: int = 0) -> np.ndarray:
+                 min_disparity: int = 0, full_dp: bool = False) -> np.ndarray:
     """Depth from a rectified stereo pair with OpenCV's semi-global block matching.
 
     The right camera sits `baseline` along the left camera's +x axis with the same
@@ -321,6 +321,8 @@ def stereo_depth(left_bgr: np.ndarray, right_bgr: np.ndarray, camera: CameraMode
             depths below fx * baseline / (min_disparity + num_disparities) cannot be seen.
         block_size: odd matching window size in pixels (>= 1).
         min_disparity: smallest disparity searched, px.
+        full_dp: aggregate along all 8 directions (SGBM's HH mode: slower, smoother) rather
+            than OpenCV's 3-way approximation.
 
     Returns:
         float32 (H, W) depth of each left-image pixel, in the unit of `baseline`; NaN where
@@ -346,7 +348,7 @@ def stereo_depth(left_bgr: np.ndarray, right_bgr: np.ndarray, camera: CameraMode
         minDisparity=min_disparity, numDisparities=num_disparities, blockSize=block_size,
         P1=8 * channels * block_size**2, P2=32 * channels * block_size**2,
         disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+        mode=cv2.STEREO_SGBM_MODE_HH if full_dp else cv2.STEREO_SGBM_MODE_SGBM_3WAY)
     disparity_px = matcher.compute(images[0], images[1]).astype(np.float32) / 16.0
     with np.errstate(divide="ignore"):
         depth = np.float32(camera.K[0, 0] * baseline) / disparity_px

@@ -15,7 +15,7 @@ or computes in well under a millisecond:
     7  box(|gray_t - gray_t-1|) / 255             temporal difference, 5x5 box
 
 and predicts q = P(b | features), b meaning *flowing* blood, trained (`clearfield train
-observation`, app.train_observation) on simulated sequences whose labels are the
+observation`, app.lab.train_observation) on simulated sequences whose labels are the
 ground-truth blood masks where the blood's own image motion exceeds 0.05 px/frame (still
 pools are in the training set and labelled not b). It is trained on DIS flow with
 PipelineConfig()'s parameters; the other backends' flow feeds it uncalibrated. Each

@@ -1,7 +1,9 @@
 """A simulated da Vinci PSM with ClearField's straight suction tool, on PyBullet.
 
-`SimPSM` implements `core.arm.Arm` on the URDF in `sim/psm.urdf` (authored from the dVRK's
-DH table; see its header). How the joints are driven: kinematically. Each `tick` writes the
+`SimPSM` is the simulated hardware on the URDF in `sim/psm.urdf` (authored from the dVRK's
+DH table; see its header), with the dVRK's operating states and CRTK command names;
+`sim.world.SimArm` puts it behind the loop's arm port (`core.arm.Arm`, timestamped reads).
+How the joints are driven: kinematically. Each `tick` writes the
 joint setpoint into PyBullet with `resetJointState`, so by default the measured tip is exactly
 where it was commanded at the end of every control period, with no lag beyond that period and
 no overshoot, whatever the physics settings. `tracking_time_constant_s` > 0 makes the joints
@@ -25,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pybullet
 
-from core.arm import Arm, ArmState, OperatingState
+from core.arm import ArmState, OperatingState
 from core.kinematics import fk, fk_tip, ik_tip, within_limits
 
 __all__ = ["CONTROL_PERIOD_S", "MAX_JOINT_SPEED", "URDF_PATH", "SimPSM"]
@@ -87,7 +89,7 @@ class _Move:
         return self.q[k] + (x - k) * (self.q[k + 1] - self.q[k]), False
 
 
-class SimPSM(Arm):
+class SimPSM:
     """A PSM in a PyBullet client, driven kinematically at the control rate.
 
     States: DISABLED -> `enable()` -> ENABLED -> `home()` (immediate) -> homed. `servo_cp`

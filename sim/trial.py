@@ -1,77 +1,46 @@
-"""One suction trial, as a steppable loop: the paper's Sec. IV-D experiment in simulation.
+"""One suction trial: the paper's Sec. IV-D experiment, in the simulated cavity.
 
-A single simulated clock ticks at the controller's 100 Hz. Every tick the arm and its
-controller advance, the suction tip drinks from the fluid, the fluid flows; every 1/30 s
-the endoscope takes a frame and `core.Pipeline` reads it, with the moving tool masked
-out from the arm's measured kinematics. When the pipeline's trajectory is ready it
-becomes a proposal, and the execution hook decides: the benchmark approves at once, the
-supervision app asks the surgeon. There is one copy of this loop.
-
-Frames: the world is the field's (mm; x columns, y rows, z down along gravity); the arm's
-base frame is the dVRK's (m; origin at the RCM; z up, so gravity is -z there).
+The trial keeps only the experiment: the scene, the injection, the ground-truth metrics
+and the end rule. The loop that detects, proposes, waits for a decision and executes is
+`core.autonomy.AutonomyLoop`, which sees the simulator only through its ports
+(`sim.world`); `clearfield bench suction` and `clearfield serve` run this same object.
 """
 
 from __future__ import annotations
 
-import enum
-import itertools
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
-import pybullet
 
-from core import Pipeline, PipelineConfig
-from core.age import pick_points
-from core.control import ControlParams, TrajectoryController
-from core.geometry import CameraModel, apply, invert, lift_path, perturb, stereo_depth
-from core.masking import shaft_silhouette
-from core.planner import plan_path
-from core.residual import residual_blood
+from core import PipelineConfig
+from core.autonomy import (
+    MODES,
+    AutonomyLoop,
+    Decision,
+    ExecutionHook,
+    LoopConfig,
+    Mode,
+    Phase,
+    Proposal,
+    auto_approve,
+)
 from sim.field import SurgicalField
-from sim.fluid import Sink
-from sim.psm import SimPSM
+from sim.world import DEPTH_SOURCES, TICK_S, DepthName, SimWorld
 
 __all__ = ["Decision", "Proposal", "Trial", "TrialConfig", "TrialMetrics", "auto_approve"]
-
-TICK_S = 0.01  # the controller's period, Sec. IV-D: 100 Hz
-SHAFT_RADIUS_MM = 2.5  # the suction tool's shaft (5 mm)
-
-
-class Decision(enum.Enum):
-    APPROVE = "approve"
-    VETO = "veto"
-    WAIT = "wait"
-
-
-@dataclass(frozen=True, eq=False)
-class Proposal:
-    """A trajectory offered for execution."""
-
-    id: int
-    created_s: float
-    trajectory_px: np.ndarray  # (N, 2) (row, col) input pixels, start to end
-    waypoints_base_m: np.ndarray  # (M, 3) lifted goals in the arm's base frame
-    waypoints_world_mm: np.ndarray  # (M, 3) the same goals in the world frame
-
-
-ExecutionHook = Callable[[Proposal], Decision]
-
-
-def auto_approve(proposal: Proposal) -> Decision:
-    """The benchmark's hook: every proposal is executed (the simulated arm only)."""
-    return Decision.APPROVE
 
 
 @dataclass(frozen=True)
 class TrialConfig:
-    """One trial. Defaults follow the paper's Sec. IV-D where it says, and say so."""
+    """One trial: the one specification the benchmark, the app and the CLI share.
+
+    Defaults follow the paper's Sec. IV-D where it says, and say so.
+    """
 
     scene: str = "cavity"
     injection: str = "top-left"
     seed: int = 0
-    mode: str = "paper"  # "paper": execute one trajectory; "closed-loop": keep going
+    mode: Mode = "paper"  # "paper": execute one trajectory; "closed-loop": keep going
     injected_ml: float = 50.0  # "roughly 50 mL of liquid is injected"
     injection_rate_ml_s: float = 2.5  # a steady bleed over 20 s (the paper gives no rate)
     width: int = 640
@@ -80,11 +49,11 @@ class TrialConfig:
     start_world_mm: tuple[float, float, float] = (60.0, 45.0, -45.0)  # tip over the middle
     suction_radius_mm: float = 4.0  # the catchment of a 5 mm suction tip
     suction_rate_ml_s: float = 6.0
-    depth: str = "exact"  # "exact" (the simulator's) or "stereo" (OpenCV SGBM)
+    depth: DepthName = "stereo"  # "stereo" (SGBM on the simulated pair) or "exact" (oracle)
     calibration_error_deg: float = 0.0  # deliberate error in T_base_camera, for robustness
     calibration_error_mm: float = 0.0
     probe_depth_mm: float | None = None  # None: the paper's 5 mm (paper), none (closed loop)
-    clearance_mm: float = 0.5  # closed loop: goals this far above the tissue seen before
+    clearance_mm: float = 1.0  # closed loop: goals this far above the tissue seen before
     tool_margin_px: float = 8.0  # widening of the projected tool mask
     rest_depth_mm: float = 2.0  # after a trajectory the tip rests this deep at its end
     # Where the tip rests after a trajectory instead (world mm), e.g. over the injection point
@@ -96,21 +65,27 @@ class TrialConfig:
     settle_s: float = 3.0  # after the injection and the arm are done, before the end
     max_duration_s: float = 120.0
     veto_cooldown_s: float = 1.0
+    # Closed loop: the cavity counts as clear below this fraction of what was injected (the
+    # end rule, stricter than the benchmark's 99 % goal, so it does not define the result).
+    clear_fraction: float = 0.005
     stall_s: float = 15.0  # closed loop: give up after this long without progress
     revisit_after_s: float = 1.0  # closed loop: nothing ready this long, plan on residual blood
     render_always: bool = False  # keep taking frames when nothing reads them (a live view)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
 
     def __post_init__(self) -> None:
-        if self.mode not in ("paper", "closed-loop"):
-            raise ValueError(f"mode must be 'paper' or 'closed-loop', got {self.mode!r}")
-        if self.depth not in ("exact", "stereo"):
-            raise ValueError(f"depth must be 'exact' or 'stereo', got {self.depth!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.depth not in DEPTH_SOURCES:
+            raise ValueError(f"depth must be one of {', '.join(DEPTH_SOURCES)}, got "
+                             f"{self.depth!r}")
         if not self.injected_ml > 0 or not self.injection_rate_ml_s > 0:
             raise ValueError("injected_ml and injection_rate_ml_s must be positive")
         if self.rest_world_mm is not None and len(self.rest_world_mm) != 3:
             raise ValueError(f"rest_world_mm must be (x, y, z) in world mm, got "
                              f"{self.rest_world_mm!r}")
+        if not 0 < self.clear_fraction < 1:
+            raise ValueError(f"clear_fraction must lie in (0, 1), got {self.clear_fraction}")
 
 
 @dataclass
@@ -119,6 +94,7 @@ class TrialMetrics:
 
     injected_ml: float = 0.0
     removed_ml: float = 0.0
+    remaining_ml: float = 0.0  # liquid still in the cavity when the trial ended
     first_blood_s: float | None = None  # first frame with blood visible (ground truth)
     ready_s: float | None = None  # first trajectory ready
     execute_start_s: float | None = None
@@ -127,11 +103,17 @@ class TrialMetrics:
     max_penetration_mm: float = 0.0
     path_length_mm: float = 0.0
     aborted: bool = False
+    fault: str | None = None
+    end_reason: str = ""
     end_s: float = 0.0
 
     @property
     def liquid_suctioned_pct(self) -> float:
         return 100.0 * self.removed_ml / self.injected_ml if self.injected_ml else 0.0
+
+    @property
+    def liquid_remaining_pct(self) -> float:
+        return 100.0 * self.remaining_ml / self.injected_ml if self.injected_ml else 0.0
 
     @property
     def time_to_react_s(self) -> float | None:
@@ -148,19 +130,14 @@ class TrialMetrics:
 
     def as_dict(self) -> dict:
         return {"liquid_suctioned_pct": self.liquid_suctioned_pct,
+                "liquid_remaining_pct": self.liquid_remaining_pct,
                 "time_to_react_s": self.time_to_react_s,
                 "time_to_execute_s": self.time_to_execute_s,
                 "max_penetration_mm": self.max_penetration_mm,
                 "path_length_mm": self.path_length_mm, "executions": self.executions,
                 "injected_ml": self.injected_ml, "removed_ml": self.removed_ml,
-                "aborted": self.aborted, "duration_s": self.end_s}
-
-
-def _T_world_base_m(rcm_world_mm) -> np.ndarray:  # noqa: N802
-    """The arm's base (RCM, z up) in the world (z down), metres."""
-    T = np.diag([1.0, -1.0, -1.0, 1.0])
-    T[:3, 3] = np.asarray(rcm_world_mm) / 1000.0
-    return T
+                "remaining_ml": self.remaining_ml, "aborted": self.aborted,
+                "fault": self.fault, "end_reason": self.end_reason, "duration_s": self.end_s}
 
 
 class Trial:
@@ -173,294 +150,144 @@ class Trial:
 
     def __init__(self, config: TrialConfig = TrialConfig(),
                  hook: ExecutionHook = auto_approve) -> None:
-        self.config, self.hook = config, hook
-        cfg = config
+        self.config = cfg = config
         self.field = SurgicalField(cfg.scene, cfg.injection, seed=cfg.seed, width=cfg.width,
                                    height=cfg.height, injection_ml=cfg.injected_ml,
                                    injection_rate_ml_s=cfg.injection_rate_ml_s)
-        self.client = pybullet.connect(pybullet.DIRECT)
-        self.T_world_base_m = _T_world_base_m(cfg.rcm_world_mm)
-        self.T_base_world_m = invert(self.T_world_base_m)
-        self.arm = SimPSM(self.client, self.T_world_base_m,
-                          tracking_time_constant_s=cfg.arm_lag_s)
-        self.arm.enable()
-        self.arm.home()
-        # Calibration as the trial believes it: camera pose in the base frame, metres, with
-        # the deliberate error if asked (the arm is driven with it; truth stays exact).
-        T_world_camera_m = self.field.endoscope.left.camera.T_world_camera.copy()
-        T_world_camera_m[:3, 3] /= 1000.0
-        T_base_camera = self.T_base_world_m @ T_world_camera_m
-        if cfg.calibration_error_deg or cfg.calibration_error_mm:
-            rng = np.random.default_rng([cfg.seed, 53])
-            T_base_camera = perturb(T_base_camera, cfg.calibration_error_deg,
-                                    cfg.calibration_error_mm, rng, length_unit="m")
-        self.T_base_camera_m = T_base_camera
-        self._T_camera_base_m = invert(T_base_camera)
-        self.camera = CameraModel.from_matrix(self.field.endoscope.intrinsics.K, cfg.width,
-                                              cfg.height)
-        self.pipeline = Pipeline(cfg.pipeline)
-        probe = cfg.probe_depth_mm
-        probe = (5.0 if cfg.mode == "paper" else 0.0) if probe is None else probe
-        workspace_min_m, workspace_max_m = self._workspace()
-        self.control_params = ControlParams(
-            probe=probe > 0, probe_depth_m=max(probe, 1e-6) / 1000.0,
-            workspace_min_m=workspace_min_m, workspace_max_m=workspace_max_m)
-        self.controller: TrajectoryController | None = None
+        self.world = SimWorld(self.field, cfg.rcm_world_mm, depth=cfg.depth,
+                              calibration_error_deg=cfg.calibration_error_deg,
+                              calibration_error_mm=cfg.calibration_error_mm,
+                              calibration_seed=cfg.seed,
+                              suction_radius_mm=cfg.suction_radius_mm,
+                              suction_rate_ml_s=cfg.suction_rate_ml_s, arm_lag_s=cfg.arm_lag_s)
+        self.world.place_tip(cfg.start_world_mm)
+        rest = (None if cfg.rest_world_mm is None
+                else tuple(self.world.world_mm_to_base_m(cfg.rest_world_mm)))
+        loop_config = LoopConfig(mode=cfg.mode, probe_depth_mm=cfg.probe_depth_mm,
+                                 clearance_mm=cfg.clearance_mm, rest_depth_mm=cfg.rest_depth_mm,
+                                 rest_base_m=rest, tool_margin_px=cfg.tool_margin_px,
+                                 veto_cooldown_s=cfg.veto_cooldown_s,
+                                 revisit_after_s=cfg.revisit_after_s)
+        w = self.world
+        self.loop = AutonomyLoop(w.camera, w.calibration, w.clock, arm=w.arm, depth=w.depth,
+                                 valve=w.valve, config=loop_config, pipeline=cfg.pipeline,
+                                 hook=hook)
         self.metrics = TrialMetrics()
-        self.time_s = 0.0
-        self.phase = "detecting"
-        self.proposal: Proposal | None = None
-        self.last_result = None
-        self.last_frame = None
-        self._ids = itertools.count(1)
-        self._next_frame_s = 1.0 / self.field.fps
-        self._veto_until = 0.0
         self._idle_since: float | None = None
-        self._resting = False
         self._progress_ml, self._progress_s = 0.0, 0.0
-        self._move_tip_to(np.asarray(cfg.start_world_mm))
-        # The view before the bleeding, for the closed loop's residual blood (core.residual).
-        rcm = np.asarray(cfg.rcm_world_mm, float)
-        clean = self.field.capture(shafts_mm=[(rcm, self.tip_world_mm(), SHAFT_RADIUS_MM)])
-        self._clean_view = clean.image
-        # The tool covers part of that view: there it shows no tissue to compare with, and
-        # once the tool has moved away the bare tissue would read as changed (residual blood).
-        self._clean_hidden = self.tool_ignore_mask()
-        # Depth of the bare tissue (the simulator's; a real system: stereo before the bleed).
-        self._clean_depth = self.field.endoscope.left.depth_mm
-        self._clean_view_small: np.ndarray | None = None
+        # The first frame is taken before any blood has flowed: the closed loop's reference.
+        w.expose_if_due()
+        self._observe()
+        self.loop.step()
 
-    # -- geometry -------------------------------------------------------------------------
-    def _workspace(self) -> tuple[np.ndarray, np.ndarray]:
-        """The Cartesian box commands must stay in: the cavity inside its walls (6 mm from
-        the border), from 60 mm above the floor to 10 mm below it, base frame (m)."""
-        size_x, size_y = self.field.scene.size_mm
-        wall = 6.0
-        corners = np.array([[x, y, z] for x in (wall, size_x - wall)
-                            for y in (wall, size_y - wall) for z in (-60.0, 10.0)]) / 1000.0
-        base = apply(self.T_base_world_m, corners)
-        return base.min(axis=0), base.max(axis=0)
+    # -- what the app and the benchmark read ----------------------------------------------
+    @property
+    def hook(self) -> ExecutionHook:
+        return self.loop.hook
 
-    def _world_mm_to_base_m(self, points_mm: np.ndarray) -> np.ndarray:
-        return apply(self.T_base_world_m, np.asarray(points_mm, float) / 1000.0)
+    @hook.setter
+    def hook(self, hook: ExecutionHook) -> None:
+        self.loop.hook = hook
 
-    def _base_m_to_world_mm(self, points_m: np.ndarray) -> np.ndarray:
-        return 1000.0 * apply(self.T_world_base_m, np.asarray(points_m, float))
+    @property
+    def psm(self):
+        return self.world.psm
 
-    def _move_tip_to(self, world_mm: np.ndarray) -> None:
-        self.arm.servo_cp(self._world_mm_to_base_m(world_mm))
-        for _ in range(3):
-            self.arm.tick(TICK_S)
+    @property
+    def phase(self) -> Phase:
+        return self.loop.phase
 
-    def tip_world_mm(self) -> np.ndarray:
-        return self._base_m_to_world_mm(self.arm.measured_cp()[:3, 3])
+    @property
+    def proposal(self) -> Proposal | None:
+        return self.loop.proposal
 
-    def tool_ignore_mask(self) -> np.ndarray:
-        """The tool's silhouette from the measured kinematics and the (believed) calibration."""
-        rcm_and_tip = np.stack([np.zeros(3), self.arm.measured_cp()[:3, 3]])
-        ends = 1000.0 * apply(self._T_camera_base_m, rcm_and_tip)
-        return shaft_silhouette(ends[0], ends[1], SHAFT_RADIUS_MM, self.camera.K,
-                                (self.config.height, self.config.width),
-                                self.config.tool_margin_px)
+    @property
+    def last_result(self):
+        return self.loop.last_result
 
-    # -- the loop -------------------------------------------------------------------------
+    @property
+    def last_frame(self):
+        """The newest frame with its ground truth (sim.field.FieldFrame)."""
+        return self.world.camera.last
+
+    @property
+    def time_s(self) -> float:
+        return self.world.clock.now_s()
+
+    @property
+    def control_params(self):
+        return self.loop.control_params
+
     @property
     def done(self) -> bool:
-        return self.phase == "done"
+        return self.loop.phase is Phase.DONE
 
+    def tip_world_mm(self) -> np.ndarray:
+        return self.world.tip_world_mm()
+
+    def tool_ignore_mask(self) -> np.ndarray:
+        return self.loop.tool_ignore_mask()
+
+    # -- the experiment -------------------------------------------------------------------
     def tick(self) -> None:
-        """One 10 ms step of everything."""
+        """One 10 ms step: the world's physics and camera, then the loop."""
         if self.done:
             return
-        self.time_s += TICK_S
-        if self.controller is not None and self.phase == "executing":
-            if not self.controller.tick():
-                self._finish_execution()
-        elif self.controller is not None and self._resting:
-            if not self.controller.tick():
-                self._resting = False
-        self.arm.tick(TICK_S)
-        tip = self.tip_world_mm()
-        sinks = self._suction(tip)
-        self.field.advance(TICK_S, sinks)
-        if self.time_s + 1e-9 >= self._next_frame_s:
-            self._next_frame_s += 1.0 / self.field.fps
-            self._camera_frame(tip)
-        if self.phase == "proposed":
-            self._decide()
-        self.metrics.injected_ml = self.field.fluid.injected_ml
-        self.metrics.removed_ml = self.field.fluid.removed_ml
-        if self._should_end():
-            self._end()
+        # The paper's trial detects no more once it has executed: no frames to take then.
+        self.world.advance(TICK_S, expose=self.config.render_always
+                           or self.phase is not Phase.HOLDING)
+        self._observe()
+        self.loop.step()
+        reason = self._end_reason()
+        if reason:
+            self._end(reason)
 
-    def _suction(self, tip_mm: np.ndarray) -> list[Sink]:
-        """The tip drinks where it is at or below the blood's surface; below the tissue is
-        contact, recorded with its depth."""
-        scene = self.field.scene
-        row, col = int(tip_mm[1] / scene.cell_mm), int(tip_mm[0] / scene.cell_mm)
-        rows, cols = self.field.fluid.shape
-        if not (0 <= row < rows and 0 <= col < cols):
-            return []
-        tip_height = -tip_mm[2]
-        terrain = self.field.terrain_mm[row, col]
-        surface = terrain + self.field.fluid.depth_at(row, col)
-        if tip_height < terrain:
-            self.metrics.max_penetration_mm = max(self.metrics.max_penetration_mm,
-                                                  terrain - tip_height)
-        if tip_height > surface:
-            return []
-        radius_cells = max(1.0, self.config.suction_radius_mm / scene.cell_mm)
-        return [Sink(cell=(row, col), radius_cells=radius_cells,
-                     max_rate_ml_s=self.config.suction_rate_ml_s)]
+    def _observe(self) -> None:
+        frame = self.world.camera.last
+        m = self.metrics
+        if m.first_blood_s is None and frame is not None and frame.mask.any():
+            m.first_blood_s = frame.time_s
+        fluid = self.field.fluid
+        m.injected_ml, m.removed_ml, m.remaining_ml = (fluid.injected_ml, fluid.removed_ml,
+                                                       fluid.present_ml)
+        m.max_penetration_mm = self.world.max_penetration_mm
+        lm = self.loop.metrics
+        m.ready_s, m.execute_start_s, m.execute_end_s = (lm.ready_s, lm.execute_start_s,
+                                                         lm.execute_end_s)
+        m.executions, m.path_length_mm, m.aborted = lm.executions, lm.path_length_mm, lm.aborted
+        m.fault = self.loop.fault
 
-    def _camera_frame(self, tip_mm: np.ndarray) -> None:
-        if self.phase == "holding" and not self.config.render_always:
-            return  # the paper's trial detects no more once it has executed
-        rcm = np.asarray(self.config.rcm_world_mm, float)
-        frame = self.field.capture(shafts_mm=[(rcm, tip_mm, SHAFT_RADIUS_MM)])
-        self.last_frame = frame
-        if self.metrics.first_blood_s is None and frame.mask.any():
-            self.metrics.first_blood_s = self.time_s
-        if self.phase == "holding":
-            return  # the paper's trial detects no more once it has executed
-        ignore = self.tool_ignore_mask()
-        result = self.pipeline.step(frame.image, ignore=ignore)
-        self.last_result = result
-        if self.phase != "detecting" or self.time_s < self._veto_until:
-            return
-        if self.config.mode == "closed-loop" and self.metrics.executions > 0:
-            # After its first trajectory the closed loop waits revisit_after_s, then plans
-            # over all the blood still lying there (flowing or not), falling back to the
-            # flowing region's own trajectory.
-            if self.time_s - (self.metrics.execute_end_s or 0.0) < self.config.revisit_after_s:
-                return
-            self._propose_residual(result, frame, ignore)
-        if self.phase == "detecting" and result.ready:
-            self._propose(result.trajectory, frame)
-
-    def _propose_residual(self, result, frame, ignore: np.ndarray) -> None:
-        """Closed loop, beyond the paper: once nothing flows, plan over the blood that was
-        seen flowing and still covers the tissue (core.residual)."""
-        h, w = result.age.shape
-        small = cv2.resize(frame.image, (w, h), interpolation=cv2.INTER_AREA)
-        hidden = cv2.resize((ignore | self._clean_hidden).astype(np.uint8), (w, h),
-                            interpolation=cv2.INTER_AREA) > 0
-        region = residual_blood(result.age, small, self._clean_small(w, h), hidden)
-        if region is None:
-            return
-        points = pick_points(result.age, region, self.config.pipeline.age)
-        if points is None:
-            return
-        path = plan_path(region, *points, self.config.pipeline.planner)
-        if len(path) < 2:
-            return
-        self._propose(self.pipeline.to_input_pixels(path), frame)
-
-    def _clean_small(self, w: int, h: int) -> np.ndarray:
-        if self._clean_view_small is None or self._clean_view_small.shape[:2] != (h, w):
-            self._clean_view_small = cv2.resize(self._clean_view, (w, h),
-                                                interpolation=cv2.INTER_AREA)
-        return self._clean_view_small
-
-    def _propose(self, trajectory_px: np.ndarray, frame) -> None:
-        cfg = self.config
-        if cfg.depth == "stereo":
-            right = self.field.capture(right=True, shafts_mm=[
-                (np.asarray(cfg.rcm_world_mm, float), self.tip_world_mm(), SHAFT_RADIUS_MM)])
-            depth = stereo_depth(frame.image, right.image, self.camera,
-                                 self.field.endoscope.baseline_mm)
-        else:
-            depth = frame.depth_mm
-        if cfg.mode == "closed-loop":
-            # Beyond the paper: the scope saw the tissue before blood covered it, so the
-            # closed loop sends the tip down through the blood to just above that tissue
-            # (clearance_mm), instead of skimming the surface it sees now.
-            depth = self._clean_depth - cfg.clearance_mm
-        points_mm, _ = lift_path(trajectory_px, depth, self.camera, 20.0, 200.0)
-        if len(points_mm) == 0:
-            return
-        waypoints_base = apply(self.T_base_camera_m, points_mm / 1000.0)
-        # Goals outside the workspace box (on the cavity's walls) are dropped like invalid
-        # depth, so the rest of the path can still be executed; the controller checks again.
-        low, high = self.control_params.workspace_min_m, self.control_params.workspace_max_m
-        waypoints_base = waypoints_base[np.all((waypoints_base >= low)
-                                               & (waypoints_base <= high), axis=1)]
-        if len(waypoints_base) < 2:
-            return
-        self.proposal = Proposal(next(self._ids), self.time_s, trajectory_px.copy(),
-                                 waypoints_base, self._base_m_to_world_mm(waypoints_base))
-        if self.metrics.ready_s is None:
-            self.metrics.ready_s = self.time_s
-        self.phase = "proposed"
-
-    def _decide(self) -> None:
-        decision = self.hook(self.proposal)
-        if decision is Decision.APPROVE:
-            self.controller = TrajectoryController(self.arm, self.control_params)
-            try:
-                self.controller.start(self.proposal.waypoints_base_m)
-            except ValueError:
-                self.controller = None  # unreachable goals: nothing moves; detect again
-                self.phase = "detecting"
-                return
-            self.phase = "executing"
-            self.metrics.executions += 1
-            if self.metrics.execute_start_s is None:
-                self.metrics.execute_start_s = self.time_s
-        elif decision is Decision.VETO:
-            self.proposal = None
-            self.phase = "detecting"
-            self._veto_until = self.time_s + self.config.veto_cooldown_s
-
-    def _finish_execution(self) -> None:
-        self.metrics.path_length_mm += 1000.0 * self.controller.path_length_m
-        self.metrics.execute_end_s = self.time_s
-        self.phase = "holding" if self.config.mode == "paper" else "detecting"
-        if not self.metrics.aborted and self.proposal is not None:
-            # The end point is the oldest blood, near the source: the tool rests there,
-            # just inside the blood, "to continuously remove any newly released blood"
-            # (Sec. III-C). The step law still applies on the way down.
-            down = np.asarray(self.control_params.gravity_base)
-            end = self.proposal.waypoints_base_m[-1] + down * self.config.rest_depth_mm / 1e3
-            if self.config.rest_world_mm is not None:
-                end = self._world_mm_to_base_m(np.asarray(self.config.rest_world_mm, float))
-            self.controller = TrajectoryController(self.arm, ControlParams(
-                **{**self.control_params.__dict__, "probe": False}))
-            try:
-                self.controller.start(end[None])
-                self._resting = True
-            except ValueError:
-                self.controller = None
-        self.proposal = None
-
-    def abort(self) -> None:
+    def abort(self) -> bool:
         """Stop the arm now (within this tick) and end the execution."""
-        if self.controller is not None and self.phase == "executing":
-            self.controller.abort()
-            self.metrics.aborted = True
-            self._finish_execution()
-        else:
-            self.arm.hold()
+        executing = self.loop.abort("aborted")
+        self._observe()
+        return executing
 
-    def _should_end(self) -> bool:
+    def _end_reason(self) -> str | None:
         """The experimenter's rule. Closed loop: once the injection is over, stop when the
-        cavity holds under 1 % of what was injected (clear), or when the loop has stalled.
-        Otherwise: stop `settle_s` after the injection and the arm are both done."""
-        cfg = self.config
-        if self.time_s >= cfg.max_duration_s:
-            return True
-        if self.field.fluid.injected_ml < cfg.injected_ml - 1e-9:
+        cavity holds under clear_fraction of what was injected, or when the loop has
+        stalled. Otherwise: stop `settle_s` after the injection and the arm are both done."""
+        cfg, fluid, now = self.config, self.field.fluid, self.time_s
+        if now >= cfg.max_duration_s - 1e-9:
+            return f"the trial's {cfg.max_duration_s:g} s are over"
+        if self.loop.fault is not None:
+            return f"fault: {self.loop.fault}"
+        if fluid.injected_ml < cfg.injected_ml - 1e-9:
             self._idle_since = None
-            return False
-        if cfg.mode == "closed-loop" and (
-                self.field.fluid.present_ml < 0.01 * cfg.injected_ml or self._stalled()):
-            return True
-        if self.phase in ("executing", "proposed") or self._resting:
+            return None
+        if cfg.mode == "closed-loop":
+            if fluid.present_ml < cfg.clear_fraction * cfg.injected_ml:
+                return f"clear: under {100 * cfg.clear_fraction:g} % of the liquid is left"
+            if self._stalled():
+                return f"stalled: no progress for {cfg.stall_s:g} s"
+        if self.phase in (Phase.EXECUTING, Phase.PROPOSED) or self.loop.resting:
             self._idle_since = None
-            return False
+            return None
         if self._idle_since is None:
-            self._idle_since = self.time_s
-        return self.time_s - self._idle_since >= cfg.settle_s
+            self._idle_since = now
+        if now - self._idle_since >= cfg.settle_s:
+            return "settled"
+        return None
 
     def _stalled(self) -> bool:
         """Closed loop: `stall_s` have passed without the suction removing another 0.25 % of
@@ -470,18 +297,15 @@ class Trial:
             self._progress_ml, self._progress_s = removed, self.time_s
         return self.time_s - self._progress_s > self.config.stall_s
 
-    def _end(self) -> None:
-        if self.controller is not None and self.controller.running:
-            self.controller.abort()  # the experiment is over: the arm stops where it is
-        self.arm.hold()
+    def _end(self, reason: str) -> None:
+        self.loop.stop(reason)  # the experiment is over: the arm stops where it is
+        self._observe()
         self.metrics.end_s = self.time_s
-        self.phase = "done"
+        self.metrics.end_reason = reason
 
     def close(self) -> None:
         """Release the PyBullet client (the arm cannot be read afterwards)."""
-        if self.client is not None:
-            pybullet.disconnect(self.client)
-            self.client = None
+        self.world.close()
 
     def __enter__(self) -> Trial:
         return self

@@ -7,8 +7,8 @@ from collections.abc import Callable
 
 import pytest
 
-from app.serve import ServerThread
-from app.settings import Settings
+from app.web.serve import ServerThread
+from app.web.settings import Settings
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -25,7 +25,7 @@ def settings(tmp_path) -> Settings:
 def client(settings):
     from fastapi.testclient import TestClient
 
-    from app.server import create_app
+    from app.web.application import create_app
 
     with TestClient(create_app(settings)) as c:
         yield c
@@ -47,7 +47,7 @@ class LiveServer(ServerThread):
     uvicorn in a thread, on a free loopback port."""
 
     def __init__(self, settings: Settings) -> None:
-        from app.serve import build
+        from app.web.serve import build
 
         self.settings = settings
         self.app, _ = build(settings, engine=True)

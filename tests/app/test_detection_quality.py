@@ -7,7 +7,7 @@ Seed 9 was used neither for choosing the defaults (seed 5) nor by the benchmark 
 import numpy as np
 import pytest
 
-from app.evaluation import score_stream
+from app.lab.evaluation import score_stream
 from core import PipelineConfig
 from sim.clips import CLIP_NAMES, ClipSpec, make_clip
 

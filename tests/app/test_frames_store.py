@@ -8,8 +8,8 @@ import threading
 
 import numpy as np
 
-from app.frames import FrameHub, encode_packet, split_packet
-from app.store import Store
+from app.web.frames import FrameHub, encode_packet, split_packet
+from app.web.store import Store
 
 
 def packet(seq: int):

@@ -1,4 +1,4 @@
-"""The viser 3D view (app.scene3d): its meshes, and a real view on a real server and trial."""
+"""The viser 3D view (app.web.scene3d): its meshes, and a real view on a real server and trial."""
 
 import math
 import urllib.request
@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from app.scene3d import FieldView3D, ViewParams, blood_mesh, heightfield_mesh, start_viser
+from app.web.scene3d import FieldView3D, ViewParams, blood_mesh, heightfield_mesh, start_viser
+from core.autonomy import Phase
 from sim.trial import Decision, Trial, TrialConfig
 
 # 160x120 frames are faster, but the pipeline proposes nothing at that size; at 320x240 the
@@ -36,7 +37,7 @@ def tick_until(trial: Trial, phase: str, max_ticks: int = 600) -> None:
 def tip_in_view_world_m(view: FieldView3D, trial: Trial) -> np.ndarray:
     """Where the URDF viser draws puts the tool tip, from the configuration viser got."""
     T_base_tip = view.urdf.get_transform("tool_tip", "base")
-    return (trial.T_world_base_m @ T_base_tip)[:3, 3]
+    return (trial.world.T_world_base_m @ T_base_tip)[:3, 3]
 
 
 @pytest.fixture(scope="module")
@@ -152,22 +153,21 @@ def test_builds_the_static_scene(view, trial):
 
 def test_update_moves_the_urdf_to_the_measured_joints(view, trial):
     view.update(trial, now_s=0.0)
-    np.testing.assert_allclose(view.urdf.cfg, trial.arm.measured_js())
+    np.testing.assert_allclose(view.urdf.cfg, trial.psm.measured_js())
     goal_world_mm = np.array([40.0, 60.0, -30.0])
-    trial.arm.servo_cp(trial.T_base_world_m[:3, :3] @ (goal_world_mm / 1000)
-                       + trial.T_base_world_m[:3, 3])
-    trial.arm.tick()
+    trial.psm.servo_cp(trial.world.T_base_world_m[:3, :3] @ (goal_world_mm / 1000)
+                       + trial.world.T_base_world_m[:3, 3])
+    trial.psm.tick()
     view.update(trial, now_s=0.01)  # joints are never throttled
-    np.testing.assert_allclose(view.urdf.cfg, trial.arm.measured_js())
+    np.testing.assert_allclose(view.urdf.cfg, trial.psm.measured_js())
     np.testing.assert_allclose(tip_in_view_world_m(view, trial), goal_world_mm / 1000,
                                atol=1e-5)
 
 
-def test_no_frame_yet_then_the_frame_on_the_frustum(view, trial):
-    assert trial.last_frame is None
-    view.update(trial, now_s=0.0)
-    assert view.frustum.image is None
-    while trial.last_frame is None:
+def test_the_newest_frame_on_the_frustum(view, trial):
+    first = trial.last_frame  # taken before the bleed, the closed loop's reference
+    assert first is not None and first.time_s == 0.0
+    while trial.last_frame is first:
         trial.tick()
     view.update(trial, now_s=1.0)
     image = view.frustum.image
@@ -197,28 +197,28 @@ def test_blood_uploads_are_throttled(view, trial):
 
 
 def test_proposed_path_shows_while_proposed_and_goes_on_veto(view, trial, hook):
-    tick_until(trial, "proposed")
+    tick_until(trial, Phase.PROPOSED)
     view.update(trial, now_s=0.0)
-    waypoints_m = trial.proposal.waypoints_world_mm / 1000
+    waypoints_m = trial.world.base_m_to_world_mm(trial.proposal.waypoints_base_m) / 1000
     segments = view.proposed.points
     assert segments.shape == (len(waypoints_m) - 1, 2, 3)
     np.testing.assert_allclose(segments[:, 0], waypoints_m[:-1], atol=1e-6)
     np.testing.assert_allclose(segments[-1, 1], waypoints_m[-1], atol=1e-6)
     hook.decision = Decision.VETO
     trial.tick()
-    assert trial.phase == "detecting"
+    assert trial.phase is Phase.DETECTING
     view.update(trial, now_s=0.01)
     assert view.proposed is None
 
 
 def test_executed_path_grows_while_executing(view, trial, hook):
-    tick_until(trial, "proposed")
+    tick_until(trial, Phase.PROPOSED)
     hook.decision = Decision.APPROVE
-    tick_until(trial, "executing")
+    tick_until(trial, Phase.EXECUTING)
     view.update(trial, 0.0)
     proposed = view.proposed
     counts, tips, now_s = [], [], 0.0
-    while trial.phase == "executing":
+    while trial.phase is Phase.EXECUTING:
         tips.append(trial.tip_world_mm() / 1000)
         view.update(trial, now_s)
         assert view.proposed is proposed  # drawn once, and stays while it executes
@@ -244,9 +244,9 @@ def test_executed_path_grows_while_executing(view, trial, hook):
 
 
 def test_reset_rebuilds_for_a_new_trial(server, view, trial, hook):
-    tick_until(trial, "proposed")
+    tick_until(trial, Phase.PROPOSED)
     hook.decision = Decision.APPROVE
-    tick_until(trial, "executing")
+    tick_until(trial, Phase.EXECUTING)
     for now_s in (0.0, 1.0):
         view.update(trial, now_s)
         for _ in range(20):

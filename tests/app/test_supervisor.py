@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from app.frames import FrameHub
-from app.store import Store
-from app.supervisor import Supervisor, TrialRequest
+from app.web.frames import FrameHub
+from app.web.store import Store
+from app.web.supervisor import Supervisor, TrialRequest
 from tests.app.conftest import wait_for
 
 

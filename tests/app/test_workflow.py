@@ -3,24 +3,24 @@
 import numpy as np
 import pytest
 
-from app.workflow import Conflict, NotFound, Phase, ProposalStatus, Supervision
-from sim.trial import Decision, Proposal
+from app.web.workflow import Conflict, NotFound, Phase, ProposalStatus, Workflow
+from core.autonomy import Decision, Proposal
 
 
 def proposal(n: int, created_s: float = 0.0) -> Proposal:
     world = np.array([[0.0, 0.0, 10.0], [3.0, 4.0, 10.0], [6.0, 8.0, 10.0]])
-    return Proposal(n, created_s, np.array([[0, 0], [1, 1], [2, 2]]), world / 1000.0, world)
+    return Proposal(n, created_s, np.array([[0, 0], [1, 1], [2, 2]]), world / 1000.0)
 
 
-def opened(**kwargs) -> tuple[Supervision, str]:
-    wf = Supervision("t", expiry_s=10.0, cooldown_s=2.0, **kwargs)
+def opened(**kwargs) -> tuple[Workflow, str]:
+    wf = Workflow("t", expiry_s=10.0, cooldown_s=2.0, **kwargs)
     decision, events = wf.offer(proposal(1), 1.0)
     assert decision is Decision.WAIT and [e.kind for e in events] == ["proposal"]
     return wf, "t.1"
 
 
 def test_detecting_to_proposed_on_offer():
-    wf = Supervision("t")
+    wf = Workflow("t")
     assert wf.phase is Phase.DETECTING and wf.current is None
     wf, pid = opened()
     assert wf.phase is Phase.PROPOSED
@@ -52,7 +52,7 @@ def test_double_approve_is_idempotent():
     assert wf.current.decided_s == 2.0  # the first approval stands
 
 
-def test_execution_ends_back_in_detecting_or_done():
+def test_execution_ends_back_in_detecting_or_holding():
     wf, pid = opened()
     wf.approve(pid, 2.0, "s")
     events = wf.execution_ended(5.0, started=True, more_to_come=True)
@@ -63,8 +63,19 @@ def test_execution_ends_back_in_detecting_or_done():
     wf2, pid2 = opened(single_execution=True)
     wf2.approve(pid2, 2.0, "s")
     wf2.execution_ended(5.0, started=True, more_to_come=False)
-    assert wf2.phase is Phase.DONE
-    assert wf2.offer(proposal(2), 6.0)[0] is Decision.VETO  # done: nothing opens
+    assert wf2.phase is Phase.HOLDING
+    assert wf2.offer(proposal(2), 6.0)[0] is Decision.VETO  # holding: nothing opens
+
+
+def test_a_fault_mid_execution_is_recorded_as_interrupted():
+    wf, pid = opened()
+    wf.approve(pid, 2.0, "s")
+    events = wf.execution_ended(3.0, started=True, more_to_come=False,
+                                fault="no camera frame for 250 ms")
+    assert [(e.kind, e.detail["reason"]) for e in events] == [
+        ("interrupted", "no camera frame for 250 ms")]
+    assert wf.proposals[pid].status is ProposalStatus.INTERRUPTED
+    assert wf.phase is Phase.HOLDING
 
 
 def test_declined_execution_is_recorded():
@@ -134,7 +145,7 @@ def test_executing_proposal_cannot_be_vetoed():
 
 
 def test_abort_only_acts_while_executing():
-    wf = Supervision("t")
+    wf = Workflow("t")
     assert wf.abort(0.5, "s") == (False, [])  # detecting: a harmless no-op
     wf, pid = opened()
     assert wf.abort(1.5, "s") == (False, [])  # proposed: nothing moves, nothing to stop
@@ -151,12 +162,12 @@ def test_abort_only_acts_while_executing():
 
 
 def test_auto_approve_is_explicit_and_recorded():
-    wf = Supervision("t", auto_approve=True)
+    wf = Workflow("t", auto_approve=True)
     decision, events = wf.offer(proposal(1), 1.0)
     assert decision is Decision.APPROVE
     assert [e.kind for e in events] == ["proposal", "approve"]
     assert events[1].actor.startswith("auto-approve")
-    assert Supervision("t").auto_approve is False
+    assert Workflow("t").auto_approve is False
 
 
 def test_finish_closes_the_open_proposal():
@@ -167,7 +178,7 @@ def test_finish_closes_the_open_proposal():
 
 
 def test_expected_duration_counts_probes():
-    wf = Supervision("t", probe_mm=5.0)
+    wf = Workflow("t", probe_mm=5.0)
     wf.offer(proposal(1), 0.0)
     # 10 mm of path plus 3 probes of 5 mm down and back, at 0.75 mm a 10 ms tick.
     assert wf.current.expected_duration_s == pytest.approx(40.0 / 75.0)
@@ -175,9 +186,9 @@ def test_expected_duration_counts_probes():
 
 def test_bad_parameters():
     with pytest.raises(ValueError):
-        Supervision("t", expiry_s=0)
+        Workflow("t", expiry_s=0)
     with pytest.raises(ValueError):
-        Supervision("t", cooldown_s=-1)
+        Workflow("t", cooldown_s=-1)
 
 
 def test_finish_during_execution_marks_it_executed():

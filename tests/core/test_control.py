@@ -5,68 +5,14 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from core.arm import Arm, ArmState, OperatingState
+from core.arm import OperatingState
 from core.control import ControlParams, TrajectoryController, expand_goals, step_towards
 from core.kinematics import IKError, ik_tip
+from tests.mocks.arm import HOME_M, FakeArm
 
 STEP_M = 0.75e-3
-HOME_M = np.array([0.0, 0.0, -0.12])
 coords = st.floats(-0.1, 0.1, allow_nan=False)
 points = st.tuples(coords, coords, coords).map(np.array)
-
-
-class FakeArm(Arm):
-    """Measured tip = last command (lag 1), a first-order lag (0 < lag < 1), or stuck (0).
-
-    The lag applies once per servo_cp call, i.e. per control period. Every call is recorded.
-    """
-
-    def __init__(self, start_m=HOME_M, lag=1.0, state=OperatingState.ENABLED):
-        self.position_m = np.array(start_m, float)
-        self.lag, self.state = lag, state
-        self.calls: list[tuple[str, np.ndarray | None]] = []
-        self.trace_m = [self.position_m.copy()]
-
-    def operating_state(self):
-        return ArmState(self.state, is_homed=True, is_busy=False)
-
-    def enable(self):
-        self.state = OperatingState.ENABLED
-
-    def disable(self):
-        self.state = OperatingState.DISABLED
-
-    def home(self):
-        pass
-
-    def measured_js(self):
-        return ik_tip(self.position_m)
-
-    def measured_cp(self):
-        pose = np.eye(4)
-        pose[:3, 3] = self.position_m
-        return pose
-
-    def setpoint_cp(self):
-        return self.measured_cp()
-
-    def servo_cp(self, position_m):
-        if self.state is not OperatingState.ENABLED:
-            raise ValueError("not enabled")
-        ik_tip(position_m)
-        self.calls.append(("servo_cp", np.array(position_m, float)))
-        self.position_m = self.position_m + self.lag * (np.asarray(position_m) - self.position_m)
-        self.trace_m.append(self.position_m.copy())
-
-    def move_cp(self, position_m):
-        raise NotImplementedError
-
-    def hold(self):
-        self.calls.append(("hold", None))
-
-    @property
-    def servos(self):
-        return [p for name, p in self.calls if name == "servo_cp"]
 
 
 def run(controller, max_ticks=20_000):

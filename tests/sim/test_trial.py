@@ -5,7 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.suction_bench import BENCH_CONFIG
+from app.lab.suction_bench import BENCH_CONFIG
+from core.autonomy import Phase
 from sim.trial import Decision, Trial, TrialConfig, auto_approve
 
 
@@ -60,37 +61,37 @@ def test_nothing_moves_the_arm_without_an_approval(make_trial):
         return Decision.VETO
 
     trial = make_trial(dataclasses.replace(SHORT, max_duration_s=3.0), hook=veto)
-    start = trial.arm.measured_js().copy()
+    start = trial.psm.measured_js().copy()
     trial.run()
     assert seen, "a trajectory should have been proposed"
     assert len(seen) == len(set(seen))  # a new proposal after each veto
-    np.testing.assert_allclose(trial.arm.measured_js(), start, atol=1e-9)
+    np.testing.assert_allclose(trial.psm.measured_js(), start, atol=1e-9)
     assert trial.metrics.executions == 0 and trial.metrics.removed_ml == 0.0
 
 
 def test_waiting_keeps_the_proposal_open_and_the_arm_still(make_trial):
     trial = make_trial(dataclasses.replace(SHORT, max_duration_s=2.0),
                        hook=lambda proposal: Decision.WAIT)
-    start = trial.arm.measured_js().copy()
+    start = trial.psm.measured_js().copy()
     while not trial.done:
         trial.tick()
-    assert trial.phase == "done" and trial.metrics.ready_s is not None
-    np.testing.assert_allclose(trial.arm.measured_js(), start, atol=1e-9)
+    assert trial.phase is Phase.DONE and trial.metrics.ready_s is not None
+    np.testing.assert_allclose(trial.psm.measured_js(), start, atol=1e-9)
 
 
 def test_abort_holds_the_arm_within_one_tick(make_trial):
     trial = make_trial(dataclasses.replace(SHORT, max_duration_s=6.0))
-    while trial.phase != "executing":
+    while trial.phase is not Phase.EXECUTING:
         trial.tick()
     for _ in range(20):
         trial.tick()
     trial.abort()
-    held = trial.arm.measured_js().copy()
+    held = trial.psm.measured_js().copy()
     for _ in range(50):
         trial.tick()
-        if trial.phase == "executing":  # a later proposal, approved again: stop looking
+        if trial.phase is Phase.EXECUTING:  # a later proposal, approved again: stop looking
             break
-        np.testing.assert_allclose(trial.arm.measured_js(), held, atol=1e-9)
+        np.testing.assert_allclose(trial.psm.measured_js(), held, atol=1e-9)
     assert trial.metrics.aborted
 
 

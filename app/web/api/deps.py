@@ -7,8 +7,8 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, WebSocket, status
 
-from app.settings import Settings
-from app.supervisor import Supervisor
+from app.web.settings import Settings
+from app.web.supervisor import Supervisor
 
 __all__ = ["COOKIE", "Actor", "Reader", "SupervisorDep", "Writer", "check_websocket"]
 

@@ -10,7 +10,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from app.evaluation import METHODS, score_stream
+from app.lab.evaluation import METHODS, score_stream
 from core import PipelineConfig
 from sim.field import SurgicalField
 from sim.scenes import DETECTION_SCENES

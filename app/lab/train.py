@@ -1,5 +1,5 @@
 """`clearfield train flow`: train the learned flow backend (core.flow_cnn) on the simulator
-(and `clearfield train observation`, app.train_observation, beside it).
+(and `clearfield train observation`, app.lab.train_observation, beside it).
 
 Triplets come from sim.flowdata, generated on the fly (never the benchmark scenes or
 seeds); the loss is the mean end-point error of the 1/8, 1/4 and 1/2 estimates upsampled
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.progress import Progress
+from app.io.progress import Progress
 
 __all__ = ["add_parser", "train_flow"]
 
@@ -179,7 +179,7 @@ def add_parser(commands) -> None:
 
 
 def _cmd_observation(args: argparse.Namespace) -> int:
-    from app.train_observation import train_observation
+    from app.lab.train_observation import train_observation
 
     command = "clearfield " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else \
         "clearfield train observation " + shlex.join(

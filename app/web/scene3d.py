@@ -15,7 +15,7 @@ every message once; nothing is encoded per client.
 Frames and units: viser's world is the trial's world frame in metres: x along the image's
 columns, y along its rows, z down along gravity. The scene's up direction is therefore -z,
 so gravity points down on screen. The arm's base frame (metres, origin at the RCM, z up)
-is placed with `trial.T_world_base_m`.
+is placed with `trial.world.T_world_base_m`.
 
 Threads: `update` and `reset` may come from any thread; they serialise on a lock. They
 read the trial, so call them from the thread that ticks it, or between ticks, and not
@@ -36,6 +36,7 @@ import viser.transforms as vtf
 import yourdfpy
 from viser.extras import ViserUrdf
 
+from core.autonomy import Phase
 from sim.psm import JOINT_NAMES, URDF_PATH
 from sim.render import BLOOD_EPS_MM
 from sim.trial import Trial
@@ -50,7 +51,7 @@ START_RGB = (40, 200, 70)
 END_RGB = (255, 140, 0)
 RCM_RGB = (250, 210, 0)
 FRUSTUM_RGB = (30, 30, 30)
-SHOWN_PHASES = ("proposed", "executing")  # phases whose proposal is drawn
+SHOWN_PHASES = (Phase.PROPOSED, Phase.EXECUTING)  # phases whose proposal is drawn
 
 
 @dataclass(frozen=True)
@@ -229,7 +230,7 @@ class FieldView3D:
                                        position=rcm_m)
         scene.add_label(f"{root}/rcm/label", "RCM", position=(0.0, 0.0, -0.006))
         self._build_frustum(trial)
-        T_world_base = trial.T_world_base_m
+        T_world_base = trial.world.T_world_base_m
         scene.add_frame(f"{root}/psm", show_axes=False, position=T_world_base[:3, 3],
                         wxyz=vtf.SO3.from_matrix(T_world_base[:3, :3]).wxyz)
         self.urdf = yourdfpy.URDF.load(str(URDF_PATH), build_scene_graph=True,
@@ -312,7 +313,7 @@ class FieldView3D:
                     self._update_image(trial)
 
     def _update_arm(self, trial: Trial) -> None:
-        cfg = np.asarray(trial.arm.measured_js(), dtype=float)[self._cfg_order]
+        cfg = np.asarray(trial.psm.measured_js(), dtype=float)[self._cfg_order]
         if self._cfg is None or not np.array_equal(cfg, self._cfg):
             self.robot.update_cfg(cfg)
             self._cfg = cfg
@@ -328,7 +329,7 @@ class FieldView3D:
         self._proposal_id = proposal_id
         if proposal is None:
             return
-        points_m = np.asarray(proposal.waypoints_world_mm, dtype=float) / 1000.0
+        points_m = trial.world.base_m_to_world_mm(proposal.waypoints_base_m) / 1000.0
         scene, group = self.server.scene, f"{self.root}/proposed"
         self._proposed_group = scene.add_frame(group, show_axes=False)
         self.proposed = scene.add_line_segments(
@@ -340,7 +341,7 @@ class FieldView3D:
                             position=points_m[-1])
 
     def _update_executed(self, trial: Trial, heavy: bool) -> None:
-        executing = trial.phase == "executing"
+        executing = trial.phase is Phase.EXECUTING
         if executing:
             tip_m = np.asarray(trial.tip_world_mm(), dtype=float) / 1000.0
             proposal_id = None if trial.proposal is None else trial.proposal.id

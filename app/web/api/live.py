@@ -1,7 +1,7 @@
 """The live channel (WebSocket) and the plain video feed (MJPEG).
 
 /api/live sends two kinds of message: text, the state as JSON (each new snapshot: about 10
-a second, and at once after each decision); binary, frame packets (app.frames). A client
+a second, and at once after each decision); binary, frame packets (app.web.frames). A client
 acknowledges each frame packet with the text "ack"; the next one goes out only then, and
 it is the newest there is, so a slow client skips frames instead of queueing them.
 """
@@ -13,7 +13,7 @@ import asyncio
 from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import StreamingResponse
 
-from app.api.deps import Reader, SupervisorDep, check_websocket
+from app.web.api.deps import Reader, SupervisorDep, check_websocket
 
 __all__ = ["router"]
 

@@ -1,9 +1,10 @@
-"""The live session: the one trial loop (sim.trial) with the surgeon in its execution hook.
+"""The live session: the one autonomy loop (core.autonomy) with the surgeon in its hook.
 
-A single thread ticks the trial; in real time it paces the simulated clock to the wall
-clock, headless it runs as fast as it can. The HTTP side calls `approve`, `veto`, `abort`
-and `start_trial` from other threads; one lock orders them between ticks, so a decision
-lands between two 10 ms control ticks and an abort holds the arm before the next one.
+A single thread ticks the session (a simulated trial, or a user's video with no arm); in
+real time it paces the loop's clock to the wall clock, headless it runs as fast as it can.
+The HTTP side calls `approve`, `veto`, `abort` and `start_trial` from other threads; one
+lock orders them between ticks, so a decision lands between two 10 ms control ticks and an
+abort holds the arm before the next one.
 Every decision is written to the store before it takes effect.
 """
 
@@ -19,77 +20,43 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
-
-from app.frames import FrameHub, encode_packet
-from app.settings import Settings
-from app.store import Store
-from app.workflow import (
+from app.web.frames import FrameHub, encode_packet
+from app.web.session import (
+    TRIAL_SCENES,
+    SourceSpec,
+    TrialRequest,
+    TrialRequestError,
+    make_session,
+)
+from app.web.settings import Settings
+from app.web.store import Store
+from app.web.workflow import (
     Conflict,
     Event,
     NotFound,
     Phase,
     ProposalRecord,
     ProposalStatus,
-    Supervision,
+    Workflow,
 )
-from core import PipelineConfig
-from sim.scenes import get_scene
-from sim.trial import Decision, Proposal, Trial, TrialConfig
+from core.autonomy import Decision, LoopEvent, Proposal
 
 __all__ = ["TRIAL_SCENES", "Supervisor", "TrialRequest", "TrialRequestError"]
 
 log = logging.getLogger("clearfield.supervisor")
 
-STATE_PERIOD_S = 0.1  # the live state's refresh period (simulated seconds)
+STATE_PERIOD_S = 0.1  # the live state's refresh period (loop seconds)
 MAX_BEHIND_S = 0.25  # real time: a loop this far behind the wall clock lets the debt go
-TRIAL_SCENES = ("cavity",)  # the scenes built for suction trials (the paper's cavity)
+# The loop's own events that go into the records (after the loop has acted on them).
+RECORDED_LOOP_EVENTS = ("fault", "declined", "skipped", "valve", "reference", "stop")
 
 PHASE_TEXT = {
     Phase.DETECTING: "Watching for flowing blood",
     Phase.PROPOSED: "A suction trajectory waits for your decision",
     Phase.EXECUTING: "The arm follows the approved trajectory",
+    Phase.HOLDING: "Holding: no more proposals in this trial",
     Phase.DONE: "Finished",
 }
-
-
-class TrialRequestError(ValueError):
-    """A trial request names something that does not exist; the message lists the options."""
-
-
-@dataclass(frozen=True)
-class TrialRequest:
-    scene: str = "cavity"
-    injection: str = "top-left"
-    seed: int = 0
-    mode: str = "closed-loop"
-    auto_approve: bool = False
-    realtime: bool = True
-    width: int = 320
-    height: int = 240
-
-    def validate(self) -> None:
-        if self.scene not in TRIAL_SCENES:
-            raise TrialRequestError(f"unknown scene {self.scene!r}; valid scenes: "
-                                    f"{', '.join(TRIAL_SCENES)}")
-        injections = get_scene(self.scene).injections
-        if self.injection not in injections:
-            raise TrialRequestError(f"unknown injection {self.injection!r} for scene "
-                                    f"{self.scene!r}; valid injections: {', '.join(injections)}")
-        if self.mode not in ("paper", "closed-loop"):
-            raise TrialRequestError(f"unknown mode {self.mode!r}; valid modes: paper, closed-loop")
-
-    def trial_config(self) -> TrialConfig:
-        # The working resolution stays the pipeline's 160x120 at the app's 320x240 input,
-        # as in the suction benchmark (app/suction_bench.py).
-        scale = 160.0 / self.width
-        return TrialConfig(scene=self.scene, injection=self.injection, seed=self.seed,
-                           mode=self.mode, width=self.width, height=self.height,
-                           render_always=True,
-                           # A surgeon takes time to decide: the trial waits longer for
-                           # progress than the benchmark's automatic approvals need.
-                           stall_s=60.0, max_duration_s=900.0,
-                           pipeline=dataclasses.replace(PipelineConfig(), flow_scale=scale))
 
 
 @dataclass
@@ -98,8 +65,8 @@ class _Live:
 
     id: str
     request: TrialRequest
-    trial: Trial
-    workflow: Supervision
+    session: object  # app.web.session.SimSession | VideoSession
+    workflow: Workflow
     status: str = "running"
     error: str | None = None
     execution_started: bool = False  # the trial took up the approved proposal
@@ -117,6 +84,7 @@ class Supervisor:
     Args:
         store: the records.
         hub: where encoded frames go.
+        spec: what is supervised: the simulated cavity, or a video or camera (advisory).
         expiry_s, cooldown_s: the workflow's proposal expiry and post-veto cool-down.
         view: optional 3D view with `reset(trial)` and `update(trial)` (the viser scene).
         view_period_s: how often the 3D view is updated.
@@ -124,8 +92,8 @@ class Supervisor:
 
     def __init__(self, store: Store, hub: FrameHub, expiry_s: float = Settings.expiry_s,
                  cooldown_s: float = Settings.cooldown_s, view=None,
-                 view_period_s: float = 1 / 15) -> None:
-        self.store, self.hub = store, hub
+                 view_period_s: float = 1 / 15, spec: SourceSpec | None = None) -> None:
+        self.store, self.hub, self.spec = store, hub, spec or SourceSpec()
         self.expiry_s, self.cooldown_s = expiry_s, cooldown_s
         self.view, self.view_period_s = view, view_period_s
         self._lock = threading.RLock()
@@ -162,31 +130,34 @@ class Supervisor:
                 self._live = None
 
     def start_trial(self, request: TrialRequest) -> str:
-        """Start a trial, replacing the running one. Returns its id."""
-        request.validate()
+        """Start a trial (a session on the supervised source), replacing the running one."""
+        if request.auto_approve and not self.spec.simulated:
+            raise TrialRequestError("auto_approve is for the simulated arm only")
         trial_id = uuid.uuid4().hex[:10]
-        config = dataclasses.replace(request.trial_config(), veto_cooldown_s=self.cooldown_s)
-        # Builds the field and the arm (about a second). Nothing is approved until the
-        # surgeon's hook is in place below.
-        trial = Trial(config, hook=lambda proposal: Decision.WAIT)
-        control = trial.control_params  # the step law the proposals' durations follow
-        workflow = Supervision(trial_id, self.expiry_s, self.cooldown_s,
-                               single_execution=request.mode == "paper",
-                               auto_approve=request.auto_approve,
-                               probe_mm=1000.0 * control.probe_depth_m if control.probe else 0.0,
-                               step_mm=1000.0 * control.step_m, rate_hz=control.rate_hz)
-        live = _Live(trial_id, request, trial, workflow)
-        trial.hook = lambda proposal: self._offer(live, proposal)  # the surgeon's decision
+        # Builds the world (about a second). Nothing is approved until the surgeon's hook
+        # is in place below.
+        session = make_session(request, self.spec, self.cooldown_s)
+        control = session.loop.control_params  # the step law the proposals' durations follow
+        workflow = Workflow(trial_id, self.expiry_s, self.cooldown_s,
+                            single_execution=request.mode == "paper",
+                            auto_approve=request.auto_approve,
+                            probe_mm=1000.0 * control.probe_depth_m if control.probe else 0.0,
+                            step_mm=1000.0 * control.step_m, rate_hz=control.rate_hz,
+                            to_world_mm=session.to_world_mm)
+        live = _Live(trial_id, request, session, workflow)
+        session.loop.hook = lambda proposal: self._offer(live, proposal)  # the surgeon's
+        session.loop.on_event = lambda event: self._loop_event(live, event)
+        config = {**dataclasses.asdict(request), **session.describe()}
         with self._lock:
             if self._live is not None:
                 self._end_trial(self._live, "aborted", f"replaced by trial {trial_id}")
-            self.store.add_trial(trial_id, dataclasses.asdict(request))
-            self._write(live, [Event("trial_started", 0.0, detail=dataclasses.asdict(request))])
-            live.wall_start, live.sim_start = time.perf_counter(), trial.time_s
+            self.store.add_trial(trial_id, config)
+            self._write(live, [Event("trial_started", 0.0, detail=config)])
+            live.wall_start, live.sim_start = time.perf_counter(), session.time_s
             self.slipped_s = 0.0
             self._live = live
-            if self.view is not None:
-                self.view.reset(trial)
+            if self.view is not None and session.kind == "sim":
+                self.view.reset(session.trial)
             self._refresh_state()
         self._wake.set()
         return trial_id
@@ -195,10 +166,13 @@ class Supervisor:
     def approve(self, proposal_id: str, actor: str) -> tuple[ProposalRecord, bool]:
         with self._lock:
             live = self._require_live(proposal_id)
-            now = live.trial.time_s
+            now = live.session.time_s
             record = live.workflow.check(proposal_id, now)
             if record.status is ProposalStatus.EXECUTING:
                 return record, False  # approving the executing proposal again: no-op
+            if live.session.loop.arm is None:
+                raise Conflict(f"no arm is connected: ClearField advises on "
+                               f"{live.session.describe()['source']}, and nothing can move")
             # Written first: the arm moves only at the trial's next tick, after this.
             self._write(live, [Event("approve", now, proposal_id, actor)], status="executing")
             changed, _ = live.workflow.approve(proposal_id, now, actor)
@@ -208,7 +182,7 @@ class Supervisor:
     def veto(self, proposal_id: str, actor: str, reason: str | None) -> ProposalRecord:
         with self._lock:
             live = self._require_live(proposal_id)
-            now = live.trial.time_s
+            now = live.session.time_s
             record = live.workflow.check(proposal_id, now)
             if record.status is ProposalStatus.EXECUTING:
                 raise Conflict(f"proposal {proposal_id} is executing: abort to stop the arm")
@@ -225,25 +199,25 @@ class Supervisor:
             live = self._live
             if live is None or live.workflow.phase is not Phase.EXECUTING:
                 return {"aborted": False, "detail": "nothing is executing"}
-            now = live.trial.time_s
+            now = live.session.time_s
             record = live.workflow.current
             waited_ms = 1000.0 * (time.perf_counter() - asked)
             self._write(live, [Event("abort", now, record.id if record else None, actor,
                                      {"lock_wait_ms": waited_ms})], status="aborted")
             live.workflow.abort(now, actor)
-            live.trial.abort()  # the arm holds before the next control tick
+            live.session.loop.abort(f"aborted by {actor}")  # holds before the next tick
             held_ms = 1000.0 * (time.perf_counter() - asked)
             self._refresh_state()
             return {"aborted": True, "proposal_id": record.id if record else None,
                     "time_s": now, "hold_latency_ms": held_ms,
-                    "arm": _arm_state(live.trial)}
+                    "arm": live.session.arm()}
 
     # -- reading --------------------------------------------------------------------------
     def proposal(self, proposal_id: str) -> dict | None:
         with self._lock:
             live = self._live
             if live is not None and proposal_id in live.workflow.proposals:
-                return _proposal_view(live.workflow.proposals[proposal_id], live.trial.time_s)
+                return _proposal_view(live.workflow.proposals[proposal_id], live.session.time_s)
         return self.store.proposal(proposal_id)
 
     def current_proposal(self) -> dict | None:
@@ -254,7 +228,7 @@ class Supervisor:
             record = live.workflow.current
             if record is None or record.status is not ProposalStatus.OPEN:
                 return None
-            return _proposal_view(record, live.trial.time_s)
+            return _proposal_view(record, live.session.time_s)
 
     def trial_status(self, trial_id: str) -> dict | None:
         with self._lock:
@@ -307,7 +281,7 @@ class Supervisor:
         state = self._snapshot()
         version = self._state[0] + 1 if self._state else 1
         self._state = (version, state, json.dumps({"type": "state", "state": state}))
-        self._state_sim_s = self._live.trial.time_s if self._live else 0.0
+        self._state_sim_s = self._live.session.time_s if self._live else 0.0
         for listener in list(self.listeners):
             listener(version)
 
@@ -315,32 +289,21 @@ class Supervisor:
         live = self._live
         if live is None:
             return {"phase": None, "phase_text": "No trial", "trial": None,
-                    "last_event": self.last_event_seq, "proposal": None, "arm": None,
-                    "figures": None}
-        trial, wf = live.trial, live.workflow
-        now = trial.time_s
+                    "session": None, "last_event": self.last_event_seq, "proposal": None,
+                    "arm": None, "fault": None, "figures": None}
+        session, wf = live.session, live.workflow
+        now = session.time_s
         current = wf.current.summary(now) if wf.current is not None else None
-        result = trial.last_result
-        blood_pct = float(result.region.mean() * 100.0) if result is not None else 0.0
-        fluid = trial.field.fluid
-        m = trial.metrics
         return {
             "phase": str(wf.phase), "phase_text": PHASE_TEXT[wf.phase],
             "last_event": self.last_event_seq,
             "trial": self._trial_view(live, with_metrics=False),
+            "session": session.describe(),
             "proposal": current,
-            "arm": live.arm if live.status != "running" else _arm_state(trial),
-            "figures": {
-                "time_s": now,
-                "blood_area_pct": blood_pct,
-                "liquid_injected_ml": fluid.injected_ml,
-                "liquid_remaining_ml": fluid.present_ml,
-                "liquid_suctioned_pct": m.liquid_suctioned_pct,
-                "time_to_react_s": m.time_to_react_s,
-                "max_penetration_mm": m.max_penetration_mm,
-                "executions": m.executions,
-                "slipped_s": self.slipped_s,  # real time: how far the simulation fell behind
-            },
+            "arm": live.arm if live.status != "running" else session.arm(),
+            "fault": session.loop.fault,
+            "figures": {**session.figures(),
+                        "slipped_s": self.slipped_s},  # real time: how far the loop fell behind
         }
 
     # -- the loop -------------------------------------------------------------------------
@@ -353,7 +316,7 @@ class Supervisor:
                 continue
             lag = 0.0
             if live.request.realtime:
-                lag = (live.trial.time_s - live.sim_start) - (time.perf_counter()
+                lag = (live.session.time_s - live.sim_start) - (time.perf_counter()
                                                               - live.wall_start)
                 if lag > 0:
                     self._stop.wait(lag)
@@ -375,7 +338,7 @@ class Supervisor:
                     self._end_trial(live, "failed", f"{type(error).__name__}: {error}")
                     continue
                 frame = self._capture_packet(live)
-                if self._dirty or live.trial.time_s - self._state_sim_s >= STATE_PERIOD_S:
+                if self._dirty or live.session.time_s - self._state_sim_s >= STATE_PERIOD_S:
                     self._dirty = False
                     self._refresh_state()
             if frame is not None:
@@ -386,39 +349,49 @@ class Supervisor:
                 time.sleep(0)  # let the HTTP threads in between ticks
 
     def _tick(self, live: _Live) -> None:
-        trial, wf = live.trial, live.workflow
-        trial.tick()
-        now = trial.time_s
+        session, wf = live.session, live.workflow
+        session.tick()
+        now, phase = session.time_s, session.loop.phase
         if wf.phase is Phase.EXECUTING:
-            if trial.phase == "executing":
+            if phase is Phase.EXECUTING:
                 live.execution_started = True
-            elif trial.phase != "proposed":  # it finished, or never started
+            elif phase is not Phase.PROPOSED:  # it finished, or never started
                 self._write(live, wf.execution_ended(now, live.execution_started,
-                                                     trial.phase == "detecting"))
+                                                     phase is Phase.DETECTING,
+                                                     session.loop.fault))
                 live.execution_started = False
-        if self.view is not None and now - live.view_s >= self.view_period_s:
+        if (self.view is not None and session.kind == "sim"
+                and now - live.view_s >= self.view_period_s):
             live.view_s = now
             try:
-                self.view.update(trial)
+                self.view.update(session.trial)
             except Exception:  # the 3D view is a picture: it never stops a trial
                 if not live.view_failed:
                     log.error("the 3D view failed:\n%s", traceback.format_exc())
                 live.view_failed = True
-        if trial.done:
-            self._end_trial(live, "aborted" if trial.metrics.aborted else "done", None)
+        if session.done:
+            aborted = session.loop.metrics.aborted
+            self._end_trial(live, "aborted" if aborted else "done", None)
 
     def _offer(self, live: _Live, proposal: Proposal) -> Decision:
-        """The trial's execution hook (called inside its tick, so under the lock)."""
-        decision, events = live.workflow.offer(proposal, live.trial.time_s)
+        """The loop's execution hook (called inside its tick, so under the lock)."""
+        decision, events = live.workflow.offer(proposal, live.session.time_s)
         self._write(live, events)  # the auto-approval too, before the arm moves
         return decision
 
+    def _loop_event(self, live: _Live, event: LoopEvent) -> None:
+        """A loop event, recorded after the loop has acted on it (holds act first)."""
+        if event.kind in RECORDED_LOOP_EVENTS:
+            self._write(live, [Event(f"loop_{event.kind}", event.time_s,
+                                     detail=dict(event.detail))])
+
     def _capture_packet(self, live: _Live):
-        frame = live.trial.last_frame
-        if frame is None or frame is live.last_frame:
+        shown = live.session.image()
+        if shown is None or shown[0] is live.last_frame:
             return None
-        live.last_frame = frame
-        result = live.trial.last_result
+        image, time_s = shown
+        live.last_frame = image
+        result = live.session.loop.last_result
         layers = None
         if result is not None:
             layers = {"probability": result.probability.copy(), "region": result.region.copy(),
@@ -429,7 +402,7 @@ class Supervisor:
         if record is not None:
             extra["proposal"] = {"id": record.id, "status": str(record.status),
                                  "path_px": record.path_px_list}
-        return frame.image, layers, frame.time_s, extra
+        return image, layers, time_s, extra
 
     def _publish(self, image, layers, time_s, extra) -> None:
         self._seq += 1
@@ -439,10 +412,14 @@ class Supervisor:
         if live.status != "running":
             return
         live.status, live.error = status, error
-        self._write(live, live.workflow.finish(live.trial.time_s, error or status))
+        session = live.session
+        if not session.done:
+            session.loop.stop(error or status)  # the arm holds, the valve closes
+        reason = error or session.end_reason() or status
+        self._write(live, live.workflow.finish(session.time_s, reason))
         self.store.end_trial(live.id, status, self._metrics(live), error)
-        live.arm = _arm_state(live.trial)  # the last reading: the client closes now
-        live.trial.close()
+        live.arm = session.arm()  # the last reading: the world closes now
+        session.close()
         if self._live is live:
             self._refresh_state()
 
@@ -473,22 +450,14 @@ class Supervisor:
         return live
 
     def _metrics(self, live: _Live) -> dict:
-        return {**live.trial.metrics.as_dict(), "aborts": live.workflow.aborts}
+        return {**live.session.metrics(), "aborts": live.workflow.aborts}
 
     def _trial_view(self, live: _Live, with_metrics: bool = True) -> dict:
         view = {"id": live.id, "status": live.status, "error": live.error,
-                "time_s": live.trial.time_s, **dataclasses.asdict(live.request)}
+                "time_s": live.session.time_s, **dataclasses.asdict(live.request)}
         if with_metrics:
             view["metrics"] = self._metrics(live)
         return view
-
-
-def _arm_state(trial: Trial) -> dict:
-    state = trial.arm.operating_state()
-    return {"state": state.state.name, "is_homed": state.is_homed, "is_busy": state.is_busy,
-            "holding": trial.phase != "executing",
-            "tip_world_mm": np.round(trial.tip_world_mm(), 2).tolist(),
-            "joints": np.round(trial.arm.measured_js(), 5).tolist()}
 
 
 def _proposal_view(record: ProposalRecord, now_s: float) -> dict:

@@ -1,4 +1,4 @@
-"""The REST routes: thin; the work is in app.supervisor and app.workflow."""
+"""The REST routes: thin; the work is in app.web.supervisor and app.web.workflow."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ from contextlib import contextmanager
 
 from fastapi import APIRouter, HTTPException, Request, Response, status
 
-from app.api.deps import COOKIE, Actor, Reader, SupervisorDep, Writer, get_settings
-from app.api.schemas import AbortResult, Decided, Health, TrialCreate, TrialCreated, VetoBody
-from app.supervisor import TrialRequest, TrialRequestError
-from app.workflow import Conflict, NotFound
+from app.web.api.deps import COOKIE, Actor, Reader, SupervisorDep, Writer, get_settings
+from app.web.api.schemas import AbortResult, Decided, Health, TrialCreate, TrialCreated, VetoBody
+from app.web.session import TrialRequest, TrialRequestError
+from app.web.workflow import Conflict, NotFound
 
 __all__ = ["router"]
 

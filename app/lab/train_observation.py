@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.progress import Progress
+from app.io.progress import Progress
 from core import PipelineConfig
 from core.flow import make_flow, texture_strength
 from core.observation import FEATURE_NAMES, ObservationModel, features, save_model

@@ -1,8 +1,9 @@
 """The supervision workflow: who may move the arm, and when. Pure: no threads, no clock.
 
-Phases: DETECTING -> PROPOSED -> EXECUTING -> DETECTING (closed loop) or DONE (the paper's
-single execution, or the trial's end). The trial runner (sim.trial) offers each trajectory
-through its execution hook; this module answers that hook with the surgeon's decision:
+Phases (core.autonomy.Phase, the loop's own): DETECTING -> PROPOSED -> EXECUTING ->
+DETECTING (closed loop) or HOLDING (the paper's single execution, or a fault), DONE at the
+trial's end. The autonomy loop offers each trajectory through its execution hook; this
+module answers that hook with the surgeon's decision:
 
     Decision.WAIT     nobody has decided yet
     Decision.APPROVE  the surgeon approved exactly this proposal
@@ -18,21 +19,15 @@ from __future__ import annotations
 
 import enum
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.trial import Decision, Proposal
+from core.autonomy import Decision, Phase, Proposal
 
 __all__ = ["Conflict", "Event", "NotFound", "Phase", "ProposalRecord", "ProposalStatus",
-           "Supervision", "WorkflowError"]
-
-
-class Phase(enum.StrEnum):
-    DETECTING = "DETECTING"
-    PROPOSED = "PROPOSED"
-    EXECUTING = "EXECUTING"
-    DONE = "DONE"
+           "Workflow", "WorkflowError"]
 
 
 class ProposalStatus(enum.StrEnum):
@@ -40,6 +35,7 @@ class ProposalStatus(enum.StrEnum):
     EXECUTING = "executing"  # approved; the arm follows it
     EXECUTED = "executed"
     ABORTED = "aborted"
+    INTERRUPTED = "interrupted"  # the loop held the arm by itself (a fault) mid-execution
     VETOED = "vetoed"
     EXPIRED = "expired"
     REPLACED = "replaced"
@@ -117,8 +113,8 @@ def expected_duration_s(path_world_mm: np.ndarray, step_mm: float, rate_hz: floa
     return length / (step_mm * rate_hz)
 
 
-class Supervision:
-    """The state machine between the trial's execution hook and the surgeon.
+class Workflow:
+    """The state machine between the loop's execution hook and the surgeon.
 
     Args:
         id_prefix: makes proposal ids unique across trials ("<prefix>.<n>").
@@ -127,17 +123,21 @@ class Supervision:
         single_execution: the paper's trial executes once, then the workflow is DONE.
         auto_approve: approve every proposal at once (simulated arm only).
         probe_mm, step_mm, rate_hz: for a proposal's expected duration.
+        to_world_mm: maps (M, 3) base-frame goals (m) into the 3D view's frame (mm).
     """
 
     def __init__(self, id_prefix: str, expiry_s: float = 30.0, cooldown_s: float = 2.0,
                  single_execution: bool = False, auto_approve: bool = False,
-                 probe_mm: float = 0.0, step_mm: float = 0.75, rate_hz: float = 100.0) -> None:
+                 probe_mm: float = 0.0, step_mm: float = 0.75, rate_hz: float = 100.0,
+                 to_world_mm: Callable[[np.ndarray], np.ndarray] = lambda p: 1000.0 * p
+                 ) -> None:
         if not expiry_s > 0 or cooldown_s < 0:
             raise ValueError("expiry_s must be positive and cooldown_s non-negative")
         self.id_prefix = id_prefix
         self.expiry_s, self.cooldown_s = expiry_s, cooldown_s
         self.single_execution, self.auto_approve = single_execution, auto_approve
         self.probe_mm, self.step_mm, self.rate_hz = probe_mm, step_mm, rate_hz
+        self.to_world_mm = to_world_mm
         self.phase = Phase.DETECTING
         self.proposals: dict[str, ProposalRecord] = {}
         self.current: ProposalRecord | None = None  # the open or executing proposal
@@ -151,7 +151,7 @@ class Supervision:
         events: list[Event] = []
         record = self.proposals.get(pid)
         if record is None:
-            if self.phase is Phase.DONE:
+            if self.phase in (Phase.HOLDING, Phase.DONE):
                 return Decision.VETO, events
             if now_s < self.cooldown_until_s:
                 return Decision.VETO, events  # not recorded: it never opened
@@ -170,14 +170,19 @@ class Supervision:
             return Decision.WAIT, events
         return Decision.VETO, events
 
-    def execution_ended(self, now_s: float, started: bool, more_to_come: bool) -> list[Event]:
-        """The trial stopped following the current proposal: it finished it (started), or
-        could not start it (not started). `more_to_come`: the trial will detect again."""
+    def execution_ended(self, now_s: float, started: bool, more_to_come: bool,
+                        fault: str | None = None) -> list[Event]:
+        """The loop stopped following the current proposal: it finished it (started), could
+        not start it (not started), or held the arm by itself (`fault`). `more_to_come`: the
+        loop will detect again."""
         record = self.current
         if record is None or self.phase is not Phase.EXECUTING:
             return []
         self.current = None
-        self.phase = Phase.DETECTING if more_to_come else Phase.DONE
+        self.phase = Phase.DETECTING if more_to_come else Phase.HOLDING
+        if fault is not None:
+            record.status, record.reason = ProposalStatus.INTERRUPTED, fault
+            return [Event("interrupted", now_s, record.id, detail={"reason": fault})]
         if not started:
             record.status, record.reason = ProposalStatus.DECLINED, "goals out of the arm's reach"
             return [Event("declined", now_s, record.id, detail={"reason": record.reason})]
@@ -241,13 +246,13 @@ class Supervision:
         record.decided_s, record.decided_by = now_s, actor
         self.aborts += 1
         self.current = None
-        self.phase = Phase.DONE if self.single_execution else Phase.DETECTING
+        self.phase = Phase.HOLDING if self.single_execution else Phase.DETECTING
         self.cooldown_until_s = now_s + self.cooldown_s
         return True, [Event("abort", now_s, record.id, actor)]
 
     # -- internals ------------------------------------------------------------------------
     def _open(self, pid: str, proposal: Proposal, now_s: float) -> ProposalRecord:
-        world = np.asarray(proposal.waypoints_world_mm, float)
+        world = np.asarray(self.to_world_mm(proposal.waypoints_base_m), float).reshape(-1, 3)
         record = ProposalRecord(
             id=pid, created_s=now_s, expires_s=now_s + self.expiry_s,
             path_px=np.asarray(proposal.trajectory_px), path_world_mm=world,

@@ -13,16 +13,17 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
-from app.api import live, routes
-from app.api.deps import Reader
-from app.frames import FrameHub
-from app.settings import Settings
-from app.store import Store
-from app.supervisor import TRIAL_SCENES, Supervisor, TrialRequest
+from app.web.api import live, routes
+from app.web.api.deps import Reader
+from app.web.frames import FrameHub
+from app.web.settings import Settings
+from app.web.store import Store
+from app.web.supervisor import TRIAL_SCENES, Supervisor, TrialRequest
+from core.autonomy import MODES
 
 __all__ = ["STATIC_DIR", "create_app"]
 
-STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
+STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 log = logging.getLogger("clearfield.server")
 
 
@@ -39,7 +40,7 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
     hub = supervisor.hub if supervisor is not None else FrameHub()
     if supervisor is None:
         supervisor = Supervisor(Store(settings.db_path), hub, settings.expiry_s,
-                                settings.cooldown_s)
+                                settings.cooldown_s, spec=settings.spec)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -76,9 +77,11 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
         from sim.scenes import get_scene
         port = getattr(supervisor, "viser_port", None)  # the engine's, once it runs
         url = app.state.viser_url or (f"http://HOST:{port}/" if port else None)
+        spec = settings.spec
         return {"viser_url": url,
                 "scenes": {s: list(get_scene(s).injections) for s in TRIAL_SCENES},
-                "modes": ["paper", "closed-loop"]}
+                "modes": list(MODES), "source": spec.source, "arm": spec.arm,
+                "simulated": spec.simulated}
 
     # The API's own description also needs the token (header or the dashboard's cookie).
     @app.get("/openapi.json", dependencies=[Reader], include_in_schema=False)

@@ -27,6 +27,8 @@ class Settings:
         expiry_s: an undecided proposal expires after this long (simulated seconds).
         cooldown_s: after a veto, the next proposal waits this long.
         scene, injection, mode, seed, headless: the trial started with the server.
+        source, right, arm, loop_video, calibration: what is supervised (see
+            app.web.session.SourceSpec): the simulated cavity by default.
     """
 
     host: str = "127.0.0.1"
@@ -44,11 +46,22 @@ class Settings:
     seed: int = 0
     headless: bool = False
     start_trial: bool = True
+    source: str = "sim"
+    right: str | None = None
+    arm: str = "sim"
+    loop_video: bool = False
+    calibration: str | None = None
 
     def __post_init__(self) -> None:
         if len(self.token) < 16:
             raise ValueError(f"the access token must have at least 16 characters "
                              f"(${TOKEN_ENV} has {len(self.token)})")
+
+    @property
+    def spec(self):
+        from app.web.session import SourceSpec
+
+        return SourceSpec(self.source, self.right, self.arm, self.loop_video, self.calibration)
 
     @property
     def hosts(self) -> list[str]:

@@ -21,8 +21,8 @@ PAPER_TABLE_I = {"top-left": (96.7, 4.1, 45.3), "top-right": (93.6, 2.6, 47.4),
 # same 160x120 grid as the default config at 640x480, for a quarter of the rendering.
 BENCH_CONFIG = TrialConfig(width=320, height=240,
                            pipeline=dataclasses.replace(PipelineConfig(), flow_scale=0.5))
-COLUMNS = ("liquid_suctioned_pct", "time_to_react_s", "time_to_execute_s", "max_penetration_mm",
-           "path_length_mm")
+COLUMNS = ("liquid_suctioned_pct", "liquid_remaining_pct", "time_to_react_s", "time_to_execute_s",
+           "max_penetration_mm", "path_length_mm")
 
 
 def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfig | None = None,
@@ -43,17 +43,21 @@ def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfi
                 config = dataclasses.replace(base, injection=injection, mode=mode, seed=seed)
                 with Trial(config) as trial:
                     metrics = trial.run().as_dict()
-                metrics.update(injection=injection, mode=mode, seed=seed)
+                metrics.update(injection=injection, mode=mode, seed=seed, depth=base.depth)
                 runs.append(metrics)
                 every.append(metrics)
                 if on_trial:
                     on_trial(mode, injection, seed, metrics)
-            row = {"injection": injection, "mode": mode, "trials": trials}
+            row = {"injection": injection, "mode": mode, "depth": base.depth,
+                   "calibration_error_deg": base.calibration_error_deg,
+                   "calibration_error_mm": base.calibration_error_mm, "trials": trials}
             for column in COLUMNS:
                 values = np.array([r[column] for r in runs if r[column] is not None], float)
                 row[column] = float(values.mean()) if values.size else None
                 row[column + "_sd"] = float(values.std()) if values.size else None
             row["reacted"] = sum(r["time_to_react_s"] is not None for r in runs)
+            row["min_suctioned_pct"] = min(r["liquid_suctioned_pct"] for r in runs)
+            row["max_penetration_mm_max"] = max(r["max_penetration_mm"] for r in runs)
             rows.append(row)
     return {"rows": rows, "trials": every, "seconds": time.perf_counter() - tic}
 
@@ -65,15 +69,18 @@ def _cell(row: dict, column: str, fmt: str) -> str:
 
 def table(rows: list[dict]) -> str:
     """Table I of the paper beside ClearField's, per injection point and mode."""
-    lines = [f"{'injection':>13} {'mode':>11} | {'suctioned %':>15} {'react s':>13} "
-             f"{'execute s':>13} {'penetr. mm':>13} | paper: {'%':>5} {'react':>6} "
-             f"{'execute':>7}"]
+    lines = [f"{'injection':>13} {'mode':>11} {'depth':>6} | {'suctioned %':>15} {'min %':>6} "
+             f"{'left %':>6} {'react s':>13} {'execute s':>13} {'penetr. mm':>13} {'max':>5} | "
+             f"paper: {'%':>5} {'react':>6} {'execute':>7}"]
     for row in rows:
         paper = PAPER_TABLE_I[row["injection"]]
-        lines.append(f"{row['injection']:>13} {row['mode']:>11} | "
+        lines.append(f"{row['injection']:>13} {row['mode']:>11} {row['depth']:>6} | "
                      f"{_cell(row, 'liquid_suctioned_pct', '5.1f'):>15} "
+                     f"{row['min_suctioned_pct']:6.2f} "
+                     f"{row['liquid_remaining_pct']:6.2f} "
                      f"{_cell(row, 'time_to_react_s', '4.1f'):>13} "
                      f"{_cell(row, 'time_to_execute_s', '4.1f'):>13} "
-                     f"{_cell(row, 'max_penetration_mm', '4.1f'):>13} | "
+                     f"{_cell(row, 'max_penetration_mm', '4.1f'):>13} "
+                     f"{row['max_penetration_mm_max']:5.2f} | "
                      f"       {paper[0]:5.1f} {paper[1]:6.1f} {paper[2]:7.1f}")
     return "\n".join(lines)

@@ -19,8 +19,8 @@ import multiprocessing
 import threading
 import traceback
 
-from app.frames import FrameHub
-from app.settings import Settings
+from app.web.frames import FrameHub
+from app.web.settings import Settings
 
 __all__ = ["EngineClient", "EngineError"]
 
@@ -47,9 +47,14 @@ class _PipeHub:
 
 
 def _engine_main(settings: Settings, commands, out) -> None:  # pragma: no cover - subprocess
-    from app.serve import make_view
-    from app.store import Store
-    from app.supervisor import Supervisor
+    import signal
+
+    # Ctrl-C reaches the whole process group: the server stops the engine in order, so the
+    # engine itself ignores SIGINT (no traceback from a second process).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from app.web.serve import make_view
+    from app.web.store import Store
+    from app.web.supervisor import Supervisor
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     view, viser_server = make_view(settings)
@@ -62,7 +67,7 @@ def _engine_main(settings: Settings, commands, out) -> None:  # pragma: no cover
 
     locked = LockedOut()
     supervisor = Supervisor(Store(settings.db_path), _PipeHub(locked), settings.expiry_s,
-                            settings.cooldown_s, view=view)
+                            settings.cooldown_s, view=view, spec=settings.spec)
 
     def on_state(version: int) -> None:  # called under the supervisor's lock
         _, text = supervisor.state_json()

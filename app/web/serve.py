@@ -1,7 +1,7 @@
-"""`clearfield serve`: the supervision app on the simulated field, in one process.
+"""`clearfield serve`: the supervision app on the simulated field, a video or a camera.
 
 FastAPI (uvicorn) serves the dashboard and the API, viser the 3D view on its own port,
-and one thread runs the trial loop, paced to real time unless --headless.
+and the engine process runs the autonomy loop, paced to real time unless --headless.
 """
 
 from __future__ import annotations
@@ -11,14 +11,25 @@ import logging
 import os
 import sys
 
-from app.settings import TOKEN_ENV, Settings
+from app.web.settings import TOKEN_ENV, Settings
 
 __all__ = ["ServerThread", "add_parser", "serve"]
 
 
 def add_parser(commands) -> None:
     p = commands.add_parser("serve", help="the supervision app: dashboard, API and 3D view "
-                            "on the simulated field")
+                            "on the simulated field, or advice on your own video")
+    p.add_argument("--source", default="sim", metavar="sim|PATH|DEVICE",
+                   help="what the endoscope is: sim (the simulated cavity, default), a video "
+                   "file or folder of frames, or a camera index")
+    p.add_argument("--right", metavar="PATH|DEVICE", help="the right eye of a stereo pair "
+                   "(gives depth, with a calibration's baseline)")
+    p.add_argument("--arm", choices=("sim", "none"), default=None,
+                   help="sim: the simulated PSM (with --source sim); none: advisory, nothing "
+                   "moves (default for a video or camera)")
+    p.add_argument("--loop", action="store_true", help="replay a video file at its end")
+    p.add_argument("--calibration", metavar="FILE", help="a calibration JSON (intrinsics, "
+                   "T_base_camera_m, workspace, baseline_mm)")
     p.add_argument("--scene", default="cavity", help="the scene (default: cavity)")
     p.add_argument("--injection", default="top-left", help="where the blood comes from")
     p.add_argument("--mode", choices=("paper", "closed-loop"), default="closed-loop",
@@ -42,12 +53,18 @@ def add_parser(commands) -> None:
 def _cmd(args: argparse.Namespace) -> int:
     hosts = tuple(args.allow_host) + (args.host, "127.0.0.1", "localhost") \
         if args.allow_host else ()
-    settings = Settings(host=args.host, port=args.port, viser_port=args.viser_port,
+    arm = args.arm or ("sim" if args.source == "sim" else "none")
+    viser_port = args.viser_port if args.source == "sim" else 0  # the 3D view shows the sim
+    settings = Settings(host=args.host, port=args.port, viser_port=viser_port,
                         db_path=args.db, allowed_hosts=hosts, scene=args.scene,
                         injection=args.injection, mode=args.mode, seed=args.seed,
-                        headless=args.headless, start_trial=not args.no_trial)
-    from app.supervisor import TrialRequest
-    TrialRequest(scene=args.scene, injection=args.injection, mode=args.mode).validate()
+                        headless=args.headless, start_trial=not args.no_trial,
+                        source=args.source, right=args.right, arm=arm, loop_video=args.loop,
+                        calibration=args.calibration)
+    from app.web.session import TrialRequest
+    settings.spec.check()
+    if settings.spec.simulated:
+        TrialRequest(scene=args.scene, injection=args.injection, mode=args.mode).validate()
     return serve(settings)
 
 
@@ -55,7 +72,7 @@ def make_view(settings: Settings):
     """The 3D view and its viser server, or (None, None) when settings.viser_port is 0."""
     if not settings.viser_port:
         return None, None
-    from app.scene3d import FieldView3D, start_viser
+    from app.web.scene3d import FieldView3D, start_viser
 
     viser_server = start_viser(settings.host, settings.viser_port)
     return _LazyView(viser_server, FieldView3D), viser_server
@@ -64,20 +81,20 @@ def make_view(settings: Settings):
 def build(settings: Settings, engine: bool = True):
     """The app, not yet running, and the 3D view's server when it lives in this process.
 
-    engine: run the trial loop in its own process (app.engine), as `clearfield serve`
+    engine: run the trial loop in its own process (app.web.engine), as `clearfield serve`
         does; otherwise in a thread of this one (tests, and the 3D view in-process).
     """
-    from app.engine import EngineClient
-    from app.frames import FrameHub
-    from app.server import create_app
-    from app.store import Store
-    from app.supervisor import Supervisor
+    from app.web.application import create_app
+    from app.web.engine import EngineClient
+    from app.web.frames import FrameHub
+    from app.web.store import Store
+    from app.web.supervisor import Supervisor
 
     if engine:
         return create_app(settings, EngineClient(settings)), None
     view, viser_server = make_view(settings)
     supervisor = Supervisor(Store(settings.db_path), FrameHub(), settings.expiry_s,
-                            settings.cooldown_s, view=view)
+                            settings.cooldown_s, view=view, spec=settings.spec)
     return create_app(settings, supervisor), viser_server
 
 
@@ -115,10 +132,13 @@ def serve(settings: Settings) -> int:
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
                             access_log=False, ws_per_message_deflate=False)
     try:
-        uvicorn.Server(config).run()
+        uvicorn.Server(config).run()  # returns on Ctrl-C, after the lifespan's shutdown
+    except KeyboardInterrupt:
+        pass
     finally:
         if viser_server is not None:
             viser_server.stop()
+    print("ClearField supervision stopped.", flush=True)
     return 0
 
 

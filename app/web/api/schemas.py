@@ -6,6 +6,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from core.autonomy import Mode
+
 __all__ = ["AbortResult", "Decided", "Health", "TrialCreate", "TrialCreated", "VetoBody"]
 
 
@@ -19,7 +21,7 @@ class TrialCreate(BaseModel):
     scene: str = Field("cavity", description="the scene; GET /api/state lists the valid ones")
     injection: str = Field("top-left", description="where the blood comes from")
     seed: int = Field(0, ge=0, le=2**31 - 1)
-    mode: Literal["paper", "closed-loop"] = Field(
+    mode: Mode = Field(
         "closed-loop", description="paper: one trajectory; closed-loop: keep going")
     auto_approve: bool = Field(False, description="approve every proposal at once: the "
                                "simulated arm only")

@@ -1,0 +1,1 @@
+"""The lab: evaluation, training and the benchmarks behind `clearfield bench`."""

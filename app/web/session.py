@@ -1,0 +1,291 @@
+"""What the supervision app supervises: one autonomy loop over a world, as a session.
+
+`SimSession` is a suction trial in the simulated cavity (`sim.trial.Trial`, with its
+simulated PSM); `VideoSession` is a user's own video or camera with no arm (advisory: the
+loop detects and proposes, nothing can be executed). The Supervisor ticks either the same
+way, one control period at a time, and reads them through the same few methods.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, get_args
+
+import numpy as np
+
+from app.io.video import InputError, VideoSource
+from core import PipelineConfig
+from core.autonomy import MODES, AutonomyLoop, LoopConfig, Mode, Phase, wait
+from core.ports import Calibration, Clock, SteppingClock, StereoDepth, WallClock
+from sim.scenes import get_scene
+from sim.trial import Trial, TrialConfig
+
+__all__ = ["ARMS", "TRIAL_SCENES", "SimSession", "SourceSpec", "TrialRequest",
+           "TrialRequestError", "VideoSession", "make_session"]
+
+TICK_S = 0.01  # one control period
+TRIAL_SCENES = ("cavity",)  # the scenes built for suction trials (the paper's cavity)
+ArmName = Literal["sim", "none"]
+ARMS: tuple[str, ...] = get_args(ArmName)
+WORKING_WIDTH_PX = 160  # the detector's grid, whatever the input size (as the benchmarks)
+
+
+class TrialRequestError(ValueError):
+    """A trial request names something that does not exist; the message lists the options."""
+
+
+@dataclass(frozen=True)
+class TrialRequest:
+    """A trial as the API asks for it: the fields of `TrialConfig` a user may choose, plus
+    how the app runs it. Everything else is TrialConfig's own default."""
+
+    scene: str = TrialConfig.scene
+    injection: str = TrialConfig.injection
+    seed: int = TrialConfig.seed
+    mode: Mode = "closed-loop"
+    auto_approve: bool = False  # the simulated arm only
+    realtime: bool = True  # pace the loop to the wall clock
+    width: int = 320  # the simulated endoscope's image, px
+    height: int = 240
+
+    def validate(self) -> None:
+        if self.scene not in TRIAL_SCENES:
+            raise TrialRequestError(f"unknown scene {self.scene!r}; valid scenes: "
+                                    f"{', '.join(TRIAL_SCENES)}")
+        injections = get_scene(self.scene).injections
+        if self.injection not in injections:
+            raise TrialRequestError(f"unknown injection {self.injection!r} for scene "
+                                    f"{self.scene!r}; valid injections: {', '.join(injections)}")
+        if self.mode not in MODES:
+            raise TrialRequestError(f"unknown mode {self.mode!r}; valid modes: "
+                                    f"{', '.join(MODES)}")
+
+    def trial_config(self, veto_cooldown_s: float) -> TrialConfig:
+        return TrialConfig(scene=self.scene, injection=self.injection, seed=self.seed,
+                           mode=self.mode, width=self.width, height=self.height,
+                           render_always=True, veto_cooldown_s=veto_cooldown_s,
+                           # A surgeon takes time to decide: the trial waits longer for
+                           # progress than the benchmark's automatic approvals need.
+                           stall_s=60.0, max_duration_s=900.0,
+                           pipeline=_pipeline(self.width))
+
+
+def _pipeline(width_px: int) -> PipelineConfig:
+    return dataclasses.replace(PipelineConfig(), flow_scale=WORKING_WIDTH_PX / width_px)
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """What `clearfield serve` supervises (its --source, --right, --arm, --loop, --calibration).
+
+    Attributes:
+        source: "sim" (the simulated cavity), a video file or folder of frames, or a camera
+            index (digits).
+        right: the right eye of a stereo pair (a video or a camera index), or None.
+        arm: "sim" (the simulated PSM; only with the simulated source) or "none" (advisory).
+        loop: replay a video file at its end.
+        calibration: a calibration JSON file (core.ports.Calibration), or None.
+    """
+
+    source: str = "sim"
+    right: str | None = None
+    arm: ArmName = "sim"
+    loop: bool = False
+    calibration: str | None = None
+
+    @property
+    def simulated(self) -> bool:
+        return self.source == "sim"
+
+    def check(self) -> None:
+        """Raises InputError naming what cannot be used."""
+        if self.arm not in ARMS:
+            raise InputError(f"--arm must be one of {', '.join(ARMS)}, got {self.arm!r}")
+        if self.simulated:
+            if self.arm != "sim":
+                raise InputError("the simulated field comes with its simulated arm: use "
+                                 "--arm sim with --source sim")
+            return
+        if self.arm == "sim":
+            raise InputError(f"--source {self.source} has no simulated arm to drive: use "
+                             "--arm none (advisory)")
+        for name in (self.source, self.right):
+            if name is not None and not name.isdigit() and not Path(name).exists():
+                raise InputError(f"{name}: no such video file or folder")
+        if self.calibration is not None:
+            try:
+                Calibration.load(self.calibration)
+            except ValueError as error:
+                raise InputError(str(error)) from None
+
+
+class SimSession:
+    """A suction trial in the simulated cavity, with the simulated PSM."""
+
+    kind = "sim"
+
+    def __init__(self, request: TrialRequest, veto_cooldown_s: float) -> None:
+        self.request = request
+        self.trial = Trial(request.trial_config(veto_cooldown_s), hook=wait)
+        self.loop = self.trial.loop
+
+    @property
+    def time_s(self) -> float:
+        return self.trial.time_s
+
+    @property
+    def done(self) -> bool:
+        return self.trial.done
+
+    def tick(self) -> None:
+        self.trial.tick()
+
+    def image(self) -> tuple[np.ndarray, float] | None:
+        frame = self.trial.last_frame
+        return None if frame is None else (frame.image, frame.time_s)
+
+    def describe(self) -> dict:
+        r = self.request
+        return {"kind": self.kind, "source": f"simulated endoscope ({r.scene}, {r.injection}, "
+                f"seed {r.seed})", "arm": "simulated PSM", "advisory": False}
+
+    def to_world_mm(self, points_base_m: np.ndarray) -> np.ndarray:
+        return self.trial.world.base_m_to_world_mm(points_base_m)
+
+    def figures(self) -> dict:
+        result, fluid, m = self.loop.last_result, self.trial.field.fluid, self.trial.metrics
+        return {"time_s": self.time_s,
+                "blood_area_pct": float(result.region.mean() * 100.0) if result else 0.0,
+                "liquid_injected_ml": fluid.injected_ml,
+                "liquid_remaining_ml": fluid.present_ml,
+                "liquid_suctioned_pct": m.liquid_suctioned_pct,
+                "time_to_react_s": m.time_to_react_s,
+                "max_penetration_mm": m.max_penetration_mm,
+                "executions": m.executions}
+
+    def metrics(self) -> dict:
+        return self.trial.metrics.as_dict()
+
+    def arm(self) -> dict:
+        trial = self.trial
+        state = trial.psm.operating_state()
+        return {"state": state.state.name, "is_homed": state.is_homed, "is_busy": state.is_busy,
+                "holding": trial.phase is not Phase.EXECUTING,
+                "tip_world_mm": np.round(trial.tip_world_mm(), 2).tolist(),
+                "joints": np.round(trial.psm.measured_js(), 5).tolist()}
+
+    def end_reason(self) -> str | None:
+        return self.trial.metrics.end_reason or None
+
+    def close(self) -> None:
+        self.trial.close()
+
+
+class VideoSession:
+    """A user's own video (or camera) with no arm: the loop advises, nothing moves."""
+
+    kind = "video"
+
+    def __init__(self, request: TrialRequest, spec: SourceSpec, veto_cooldown_s: float) -> None:
+        from app.devices.camera import CameraSource
+        from app.io.sources import VideoFileSource
+
+        self.request, self.spec = request, spec
+        device = spec.source.isdigit()
+        self.clock: Clock = WallClock() if device else SteppingClock()
+        if device:
+            self.frames = CameraSource(int(spec.source), self.clock,
+                                       None if spec.right is None else int(spec.right))
+            first = self.frames._newest.image  # the camera's first frame, for its size
+        else:
+            self.frames = VideoFileSource(spec.source, self.clock, right=spec.right,
+                                          loop=spec.loop)
+            first = next(iter(VideoSource(Path(spec.source))))
+        height, width = first.shape[:2]
+        self.calibration = _calibration(spec.calibration, width, height)
+        depth = None
+        if spec.right is not None and self.calibration.baseline_mm:
+            depth = StereoDepth(self.calibration.camera, self.calibration.baseline_mm)
+        config = LoopConfig(mode=request.mode, veto_cooldown_s=veto_cooldown_s)
+        self.loop = AutonomyLoop(self.frames, self.calibration, self.clock, depth=depth,
+                                 config=config, pipeline=_pipeline(width), hook=wait)
+        self._end_reason: str | None = None
+
+    @property
+    def time_s(self) -> float:
+        return self.clock.now_s()
+
+    @property
+    def done(self) -> bool:
+        return self.loop.phase is Phase.DONE
+
+    def tick(self) -> None:
+        if isinstance(self.clock, SteppingClock):
+            self.clock.advance(TICK_S)
+        self.loop.step()
+        if self.frames.ended and not self.done:
+            self._end_reason = "the video ended"
+            self.loop.stop(self._end_reason)
+
+    def image(self) -> tuple[np.ndarray, float] | None:
+        frame = self.loop.last_frame
+        return None if frame is None else (frame.image, frame.time_s)
+
+    def describe(self) -> dict:
+        what = (f"camera {self.spec.source}" if self.spec.source.isdigit()
+                else f"video {Path(self.spec.source).name}")
+        if self.spec.right is not None:
+            what += " (stereo)"
+        return {"kind": self.kind, "source": what, "arm": "none (advisory: nothing moves)",
+                "advisory": True}
+
+    def to_world_mm(self, points_base_m: np.ndarray) -> np.ndarray:
+        return 1000.0 * np.asarray(points_base_m, float)
+
+    def figures(self) -> dict:
+        result = self.loop.last_result
+        frame = self.loop.last_frame
+        return {"time_s": self.time_s,
+                "blood_area_pct": float(result.region.mean() * 100.0) if result else 0.0,
+                "frame": None if frame is None else frame.index,
+                "frames_dropped": getattr(self.frames, "dropped", 0),
+                "proposals": sum(e.kind == "proposal" for e in self.loop.events)}
+
+    def metrics(self) -> dict:
+        m = self.loop.metrics
+        return {"ready_s": m.ready_s, "proposals": self.figures()["proposals"],
+                "end_reason": self._end_reason, "duration_s": self.time_s}
+
+    def arm(self) -> None:
+        return None
+
+    def end_reason(self) -> str | None:
+        return self._end_reason
+
+    def close(self) -> None:
+        self.frames.close()
+
+
+def _calibration(path: str | None, width: int, height: int) -> Calibration:
+    """The file's calibration for this image size, or a plain guess (no registration)."""
+    if path is not None:
+        calibration = Calibration.load(path)
+        if (calibration.width_px, calibration.height_px) != (width, height):
+            calibration = calibration.scaled(width, height)
+        return calibration
+    f = float(width)  # a ~53 deg horizontal field of view: only drawing needs it
+    K = np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    return Calibration(K, width, height)
+
+
+def make_session(request: TrialRequest, spec: SourceSpec, veto_cooldown_s: float):
+    """The session for a request on what the server supervises."""
+    if spec.simulated:
+        request.validate()
+        return SimSession(request, veto_cooldown_s)
+    if request.mode not in MODES:
+        raise TrialRequestError(f"unknown mode {request.mode!r}; valid modes: "
+                                f"{', '.join(MODES)}")
+    return VideoSession(request, spec, veto_cooldown_s)

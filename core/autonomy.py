@@ -1,0 +1,595 @@
+"""The autonomy loop: detect, propose, decide, execute, rest or re-plan; the world behind ports.
+
+One `AutonomyLoop.step()` is one control period (100 Hz, Sec. IV-D). Each step it follows
+the approved trajectory, reads the newest camera frame through `core.Pipeline`, turns a
+ready trajectory into a `Proposal` lifted into the arm's base frame, and asks the execution
+hook what to do with it: the benchmark approves at once (simulated arm only), the
+supervision app asks the surgeon. The simulator, a video file and a dVRK run this one loop.
+
+Holds the loop decides by itself (a fault: the arm refused or left ENABLED, a stale pose,
+a camera that stalls, a late tick on the wall clock, a valve that fails) act on the arm
+first and are recorded after, as `LoopEvent`s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal, get_args
+
+import cv2
+import numpy as np
+
+from core.age import pick_points
+from core.control import ControlParams, TrajectoryController
+from core.geometry import apply, lift_path
+from core.masking import shaft_silhouette
+from core.pipeline import FrameResult, Pipeline, PipelineConfig
+from core.planner import plan_path
+from core.ports import (
+    Arm,
+    Calibration,
+    Clock,
+    DepthSource,
+    Frame,
+    FrameSource,
+    NoValve,
+    SuctionValve,
+    ValveError,
+    smooth_depth,
+)
+from core.residual import residual_blood
+
+__all__ = ["MODES", "AutonomyLoop", "Decision", "ExecutionHook", "LoopConfig", "LoopEvent",
+           "LoopMetrics", "Mode", "Phase", "Proposal", "auto_approve", "wait"]
+
+_OCCLUSION_KERNEL = np.ones((9, 41), np.uint8)  # 20 px each side along the stereo baseline
+Mode = Literal["paper", "closed-loop"]
+MODES: tuple[str, ...] = get_args(Mode)
+
+
+class Phase(enum.StrEnum):
+    """Where the loop is; the workflow, the app and the 3D view all read this one enum."""
+
+    DETECTING = "DETECTING"  # watching for flowing blood
+    PROPOSED = "PROPOSED"  # a trajectory waits for the execution hook's decision
+    EXECUTING = "EXECUTING"  # the arm follows the approved trajectory
+    HOLDING = "HOLDING"  # no more proposals: the paper's single execution is done, or a fault
+    DONE = "DONE"  # stopped
+
+
+class Decision(enum.Enum):
+    APPROVE = "approve"
+    VETO = "veto"
+    WAIT = "wait"
+
+
+@dataclass(frozen=True, eq=False)
+class Proposal:
+    """A trajectory offered for execution.
+
+    Attributes:
+        id: 1, 2, ... within one loop.
+        created_s: the loop's clock when it was made.
+        trajectory_px: (N, 2) (row, col) input pixels, start to end.
+        waypoints_base_m: (M, 3) the lifted goals in the arm's base frame, m; (0, 3) when
+            the world has no arm or no depth (advisory).
+    """
+
+    id: int
+    created_s: float
+    trajectory_px: np.ndarray
+    waypoints_base_m: np.ndarray
+
+    @property
+    def executable(self) -> bool:
+        return len(self.waypoints_base_m) >= 2
+
+
+ExecutionHook = Callable[[Proposal], Decision]
+
+
+def auto_approve(proposal: Proposal) -> Decision:
+    """The benchmark's hook: every proposal is executed (the simulated arm only)."""
+    return Decision.APPROVE
+
+
+def wait(proposal: Proposal) -> Decision:
+    """The hook until a surgeon's is in place: nothing is approved."""
+    return Decision.WAIT
+
+
+@dataclass(frozen=True)
+class LoopEvent:
+    """Something the loop did, for the record: what, when (loop clock) and the details.
+
+    Kinds: reference, proposal, skipped, declined, execute, executed, abort, fault, valve,
+    rested, stop.
+    """
+
+    kind: str
+    time_s: float
+    detail: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The loop's parameters; the paper's values where it gives them (Sec. III-C, IV-D)."""
+
+    mode: Mode = "paper"  # "paper": one trajectory, then rest; "closed-loop": keep going
+    probe_depth_mm: float | None = None  # None: the paper's 5 mm (paper), no probing (closed)
+    # Closed loop (beyond the paper): goals this far above the tissue seen before the bleed,
+    # and lowered by descent_step_mm (up to max_descent_mm) wherever blood is still seen
+    # where the tool has already passed: stereo depth errs by a millimetre or two.
+    clearance_mm: float = 1.0
+    descent_step_mm: float = 0.25
+    max_descent_mm: float = 1.5
+    rest_depth_mm: float = 2.0  # after a trajectory the tip rests this deep at its end
+    rest_base_m: tuple[float, float, float] | None = None  # rest here instead (diagnostics)
+    shaft_radius_mm: float = 2.5  # the suction tool's shaft (5 mm)
+    tool_margin_px: float = 8.0  # widening of the projected tool mask
+    veto_cooldown_s: float = 1.0  # after a veto, no proposal for this long
+    revisit_after_s: float = 1.0  # closed loop: after an execution, plan on residual blood
+    min_depth_mm: float = 20.0  # depth outside this range is invalid when lifting
+    max_depth_mm: float = 200.0
+    frame_stall_s: float = 0.2  # executing with no new frame this long: hold
+    max_pose_age_s: float = 0.1  # executing on a measured_cp older than this: hold
+    max_tick_gap_s: float = 0.05  # wall clock: a control tick this late: hold
+    control: ControlParams = ControlParams()  # the step law; the workspace comes from the
+    # calibration
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        for name in ("frame_stall_s", "max_pose_age_s", "max_tick_gap_s", "veto_cooldown_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0 s, got {getattr(self, name)}")
+        if self.rest_base_m is not None and len(self.rest_base_m) != 3:
+            raise ValueError(f"rest_base_m must be (x, y, z) in m, got {self.rest_base_m!r}")
+
+    @property
+    def probe_mm(self) -> float:
+        if self.probe_depth_mm is not None:
+            return self.probe_depth_mm
+        return 5.0 if self.mode == "paper" else 0.0
+
+
+@dataclass
+class LoopMetrics:
+    """What the loop itself knows of a run (loop clock, s)."""
+
+    ready_s: float | None = None  # first trajectory ready
+    execute_start_s: float | None = None
+    execute_end_s: float | None = None
+    executions: int = 0
+    path_length_mm: float = 0.0
+    aborted: bool = False
+    faults: int = 0
+
+
+@dataclass
+class _Reference:
+    """The view before the bleed, for the closed loop (image, tool pixels, tissue depth)."""
+
+    image: np.ndarray
+    hidden: np.ndarray
+    depth_mm: np.ndarray | None
+    small: dict = field(default_factory=dict)
+
+
+class AutonomyLoop:
+    """The one loop, over ports.
+
+    Args:
+        frames: where frames come from.
+        calibration: intrinsics (of the frames' size), T_base_camera and the workspace.
+        clock: the loop's time (the simulator's stepping clock or the wall clock).
+        arm: the PSM, or None (advisory: proposals are shown, never executed).
+        depth: the depth source, or None (no 3D goals: advisory).
+        valve: the suction valve (default: none to command).
+        config: the loop's parameters.
+        pipeline: the detector's configuration.
+        hook: decides on each proposal (default: `wait`, which approves nothing).
+        on_event: called with each LoopEvent after the loop has acted on it.
+    """
+
+    def __init__(self, frames: FrameSource, calibration: Calibration, clock: Clock, *,
+                 arm: Arm | None = None, depth: DepthSource | None = None,
+                 valve: SuctionValve | None = None, config: LoopConfig = LoopConfig(),
+                 pipeline: PipelineConfig | None = None, hook: ExecutionHook = wait,
+                 on_event: Callable[[LoopEvent], None] | None = None) -> None:
+        self.frames, self.calibration, self.clock = frames, calibration, clock
+        self.arm, self.depth, self.valve = arm, depth, valve or NoValve()
+        self.config, self.hook, self.on_event = config, hook, on_event
+        self.camera = calibration.camera
+        self.pipeline_config = pipeline = pipeline or PipelineConfig()
+        self.pipeline = Pipeline(pipeline)
+        probe_mm = config.probe_mm
+        self.control_params = dataclasses.replace(
+            config.control, probe=probe_mm > 0, probe_depth_m=max(probe_mm, 1e-6) / 1000.0,
+            workspace_min_m=calibration.workspace_min_m,
+            workspace_max_m=calibration.workspace_max_m)
+        self._registered = arm is not None and calibration.T_base_camera is not None
+        self._T_camera_base = calibration.T_camera_base if self._registered else None
+        self.phase = Phase.DETECTING
+        self.proposal: Proposal | None = None
+        self.controller: TrajectoryController | None = None
+        self.resting = False
+        self.last_frame: Frame | None = None
+        self.last_result: FrameResult | None = None
+        self.metrics = LoopMetrics()
+        self.events: list[LoopEvent] = []
+        self.fault: str | None = None
+        self.reference: _Reference | None = None
+        self._ids = itertools.count(1)
+        self._veto_until_s = -np.inf
+        self._last_step_s: float | None = None
+        self._last_frame_s: float | None = None
+        self._last_skip: str | None = None
+        self._descent_mm: np.ndarray | None = None  # closed loop, per input pixel
+        self._passed: np.ndarray | None = None  # pixels the last executed path swept
+
+    # -- reading the world ----------------------------------------------------------------
+    @property
+    def advisory(self) -> bool:
+        """True when nothing can be executed: no arm, no registration or no depth."""
+        return not self._registered or self.depth is None
+
+    def tip_base_m(self) -> np.ndarray | None:
+        """The measured tip in the base frame (m), or None without an arm."""
+        return None if self.arm is None else np.asarray(self.arm.measured_cp()[0])[:3, 3]
+
+    def tool_ignore_mask(self) -> np.ndarray | None:
+        """The tool's silhouette from the measured kinematics and the calibration, or None."""
+        if not self._registered:
+            return None
+        rcm_and_tip = np.stack([np.zeros(3), self.tip_base_m()])
+        ends = 1000.0 * apply(self._T_camera_base, rcm_and_tip)
+        return shaft_silhouette(ends[0], ends[1], self.config.shaft_radius_mm, self.camera.K,
+                                self.camera.shape, self.config.tool_margin_px)
+
+    # -- the loop -------------------------------------------------------------------------
+    def step(self) -> None:
+        """One control period: follow the path, read the newest frame, decide."""
+        if self.phase is Phase.DONE:
+            return
+        now = self.clock.now_s()
+        late = self._last_step_s is not None and now - self._last_step_s
+        self._last_step_s = now
+        if self.phase is Phase.EXECUTING:
+            if self.clock.realtime and late and late > self.config.max_tick_gap_s:
+                self._fault(f"control tick {1000 * late:.0f} ms after the last (limit "
+                            f"{1000 * self.config.max_tick_gap_s:.0f} ms)", now)
+            else:
+                self._control(now)
+        elif self.resting:
+            self._rest(now)
+        frame = self.frames.read()
+        if frame is not None:
+            self._last_frame_s = now
+            self._see(frame, now)
+        elif (self.phase is Phase.EXECUTING and self._last_frame_s is not None
+              and now - self._last_frame_s > self.config.frame_stall_s):
+            self._fault(f"no camera frame for {1000 * (now - self._last_frame_s):.0f} ms "
+                        f"(limit {1000 * self.config.frame_stall_s:.0f} ms)", now)
+        if self.phase is Phase.PROPOSED:
+            self._decide(now)
+
+    def abort(self, reason: str = "aborted") -> bool:
+        """Stop the arm now. Returns True if an execution was running (it ends, aborted)."""
+        now = self.clock.now_s()
+        executing = self.phase is Phase.EXECUTING and self.controller is not None
+        self._hold_arm()  # first: the arm stops before anything is recorded
+        self.resting = False
+        if executing:
+            self.metrics.aborted = True
+            self._end_execution(now)
+        self._set_valve(False, now)
+        self._emit("abort", now, reason=reason, was_executing=executing)
+        return executing
+
+    def stop(self, reason: str) -> None:
+        """End the loop: the arm holds where it is, the valve closes."""
+        now = self.clock.now_s()
+        self._hold_arm()
+        self.resting = False
+        if self.phase is Phase.EXECUTING:
+            self._end_execution(now)
+        self._set_valve(False, now)
+        self.proposal = None
+        self.phase = Phase.DONE
+        self._emit("stop", now, reason=reason)
+
+    # -- internals: control ---------------------------------------------------------------
+    def _control(self, now: float) -> None:
+        try:
+            _, measured_s = self.arm.measured_cp()
+            age_s = now - measured_s
+            if age_s > self.config.max_pose_age_s:
+                self._fault(f"measured_cp is {1000 * age_s:.0f} ms old (limit "
+                            f"{1000 * self.config.max_pose_age_s:.0f} ms)", now)
+                return
+            running = self.controller.tick()
+        except Exception as error:  # noqa: BLE001 - an arm that raises is a fault, held
+            self._fault(f"the arm failed: {type(error).__name__}: {error}", now)
+            return
+        if not running:
+            if self.controller.fault is not None:
+                self._fault(self.controller.fault, now)
+            else:
+                self._finish_execution(now)
+
+    def _rest(self, now: float) -> None:
+        try:
+            running = self.controller.tick()
+        except Exception as error:  # noqa: BLE001
+            self._fault(f"the arm failed while resting: {type(error).__name__}: {error}", now)
+            return
+        if not running:
+            self.resting = False
+            if self.controller.fault is not None:
+                self._fault(self.controller.fault, now)
+            else:
+                self._emit("rested", now)
+
+    def _hold_arm(self) -> str | None:
+        """Hold the arm (every controller stops); the arm's refusal, if any."""
+        if self.controller is not None and self.controller.running:
+            self.controller.abort()
+            return None
+        if self.arm is None:
+            return None
+        try:
+            self.arm.hold()
+        except Exception as error:  # noqa: BLE001 - reported with the hold's reason
+            return f"hold() refused: {error}"
+        return None
+
+    def _fault(self, reason: str, now: float) -> None:
+        refused = self._hold_arm()  # first: the arm stops
+        self.resting = False
+        if self.phase is Phase.EXECUTING:
+            self._end_execution(now)
+        self._set_valve(False, now)
+        self.proposal = None
+        self.phase = Phase.HOLDING
+        self.fault = reason if refused is None else f"{reason}; {refused}"
+        self.metrics.faults += 1
+        self._emit("fault", now, reason=self.fault)
+
+    def _set_valve(self, is_open: bool, now: float) -> bool:
+        if self.valve.is_open == is_open:
+            return True
+        try:
+            self.valve.set_open(is_open)
+        except ValveError as error:
+            self._emit("valve", now, open=is_open, ok=False, error=str(error))
+            if is_open:
+                return False
+            self.fault = f"the suction valve did not close: {error}"
+            return True
+        self._emit("valve", now, open=is_open, ok=True)
+        return True
+
+    def _end_execution(self, now: float) -> None:
+        self.metrics.path_length_mm += 1000.0 * self.controller.path_length_m
+        self.metrics.execute_end_s = now
+        self.phase = Phase.HOLDING if self.config.mode == "paper" else Phase.DETECTING
+        self.proposal = None
+
+    def _finish_execution(self, now: float) -> None:
+        last = self.proposal.waypoints_base_m[-1]
+        self._passed = self._swept(self.proposal.trajectory_px)
+        self._end_execution(now)
+        self._emit("executed", now, path_length_mm=self.metrics.path_length_mm)
+        # The end point is the oldest blood, near the source: the tool rests there, just
+        # inside the blood, "to continuously remove any newly released blood" (Sec. III-C).
+        down = np.asarray(self.control_params.gravity_base)
+        end = last + down * self.config.rest_depth_mm / 1e3
+        if self.config.rest_base_m is not None:
+            end = np.asarray(self.config.rest_base_m, float)
+        self.controller = TrajectoryController(
+            self.arm, dataclasses.replace(self.control_params, probe=False))
+        try:
+            self.controller.start(end[None])
+            self.resting = True
+        except ValueError as error:
+            self._emit("rested", now, skipped=str(error))
+
+    def _decide(self, now: float) -> None:
+        proposal = self.proposal
+        decision = self.hook(proposal)
+        if decision is Decision.APPROVE:
+            if not proposal.executable or self.arm is None:
+                self._decline("no arm is connected" if self.arm is None
+                              else "the proposal has no 3D goals", now)
+                return
+            controller = TrajectoryController(self.arm, self.control_params)
+            try:
+                controller.start(proposal.waypoints_base_m)
+            except ValueError as error:  # IKError included: nothing moves; detect again
+                self._decline(str(error), now)
+                return
+            if not self._set_valve(True, now):
+                self._fault("the suction valve did not open", now)
+                return
+            if self.resting and self.controller is not None:
+                self.controller.abort()
+            self.resting = False
+            self.controller = controller
+            self.phase = Phase.EXECUTING
+            self.metrics.executions += 1
+            if self.metrics.execute_start_s is None:
+                self.metrics.execute_start_s = now
+            self._emit("execute", now, proposal_id=proposal.id)
+        elif decision is Decision.VETO:
+            self.proposal = None
+            self.phase = Phase.DETECTING
+            self._veto_until_s = now + self.config.veto_cooldown_s
+
+    def _decline(self, reason: str, now: float) -> None:
+        self._emit("declined", now, proposal_id=self.proposal.id, reason=reason)
+        self.proposal = None
+        self.phase = Phase.DETECTING
+
+    # -- internals: perception ------------------------------------------------------------
+    def _see(self, frame: Frame, now: float) -> None:
+        if frame.shape != self.camera.shape:
+            self._fault(f"the camera's frames are {frame.shape[1]}x{frame.shape[0]}, the "
+                        f"calibration's {self.camera.width}x{self.camera.height}", now)
+            return
+        self.last_frame = frame
+        ignore = self.tool_ignore_mask()
+        if self.config.mode == "closed-loop" and self.reference is None:
+            self._take_reference(frame, ignore, now)
+        if self.phase in (Phase.HOLDING, Phase.DONE):
+            return  # the paper's trial detects no more once it has executed
+        result = self.pipeline.step(frame.image, ignore=ignore)
+        self.last_result = result
+        if self.phase is not Phase.DETECTING or now < self._veto_until_s:
+            return
+        if self.config.mode == "closed-loop" and self.metrics.executions > 0:
+            # After its first trajectory the closed loop waits revisit_after_s, then plans
+            # over all the blood still lying there (flowing or not), falling back to the
+            # flowing region's own trajectory.
+            if now - (self.metrics.execute_end_s or 0.0) < self.config.revisit_after_s:
+                return
+            self._propose_residual(result, frame, ignore, now)
+        if self.phase is Phase.DETECTING and result.ready:
+            self._propose(result.trajectory, frame, ignore, now)
+
+    def _take_reference(self, frame: Frame, ignore: np.ndarray | None, now: float) -> None:
+        """The view before the bleed (beyond the paper): the closed loop's tissue."""
+        hidden = np.zeros(frame.shape, bool) if ignore is None else ignore
+        depth = None
+        if self.depth is not None and self._registered:
+            depth = self._depth(frame, hidden, now)
+        self.reference = _Reference(frame.image.copy(), hidden, depth)
+        valid = None if depth is None else float(np.isfinite(depth).mean())
+        self._emit("reference", now, frame_index=frame.index, depth_valid=valid)
+
+    def _depth(self, frame: Frame, hidden: np.ndarray | None, now: float) -> np.ndarray | None:
+        """The frame's depth, mm, with the tool's pixels filled from the tissue around them."""
+        try:
+            depth = np.array(self.depth.depth_mm(frame), np.float32)
+        except ValueError as error:
+            self._skip(f"no depth: {error}", now)
+            return None
+        c = self.config
+        depth[~((depth >= c.min_depth_mm) & (depth <= c.max_depth_mm))] = np.nan
+        if hidden is not None and hidden.any():
+            # Beside an instrument lies tissue the other eye cannot see (as wide as the
+            # instrument's disparity over the tissue's), where stereo matches the instrument:
+            # that band is unknown too.
+            hidden = cv2.dilate(hidden.astype(np.uint8), _OCCLUSION_KERNEL) > 0
+            depth[hidden] = np.nan
+        return smooth_depth(depth, self.depth.smooth_px, fill=hidden)
+
+    def _propose_residual(self, result: FrameResult, frame: Frame, ignore: np.ndarray | None,
+                          now: float) -> None:
+        """Closed loop, beyond the paper: once nothing flows, plan over the blood that was
+        seen flowing and still covers the tissue (core.residual)."""
+        h, w = result.age.shape
+        small = cv2.resize(frame.image, (w, h), interpolation=cv2.INTER_AREA)
+        hidden = self.reference.hidden if ignore is None else ignore | self.reference.hidden
+        hidden = cv2.resize(hidden.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
+        clean = self.reference.small.get((h, w))
+        if clean is None:
+            clean = self.reference.small[(h, w)] = cv2.resize(
+                self.reference.image, (w, h), interpolation=cv2.INTER_AREA)
+        region = residual_blood(result.age, small, clean, hidden)
+        if region is None:
+            return
+        points = pick_points(result.age, region, self.pipeline_config.age)
+        if points is None:
+            return
+        path = plan_path(region, *points, self.pipeline_config.planner)
+        if len(path) < 2:
+            return
+        self._descend(region)
+        self._propose(self.pipeline.to_input_pixels(path), frame, ignore, now)
+
+    def _swept(self, trajectory_px: np.ndarray) -> np.ndarray:
+        """The input pixels within the suction tip's reach of a path (its radius, ~4 mm)."""
+        swept = np.zeros(self.camera.shape, np.uint8)
+        points = np.round(np.asarray(trajectory_px)[:, ::-1]).astype(np.int32)  # (x, y)
+        radius_px = max(2, int(round(self.camera.K[0, 0] * 4.0 / 100.0)))
+        cv2.polylines(swept, [points.reshape(-1, 1, 2)], False, 1, thickness=2 * radius_px)
+        return swept > 0
+
+    def _descend(self, region_small: np.ndarray) -> None:
+        """Blood still lies where the tool already passed: go lower there next time."""
+        if self._passed is None or self.reference is None:
+            return
+        if self._descent_mm is None:
+            self._descent_mm = np.zeros(self.camera.shape, np.float32)
+        region = cv2.resize(region_small.astype(np.uint8), self.camera.shape[::-1],
+                            interpolation=cv2.INTER_NEAREST) > 0
+        still = region & self._passed
+        c = self.config
+        self._descent_mm[still] = np.minimum(self._descent_mm[still] + c.descent_step_mm,
+                                             c.max_descent_mm)
+        self._passed = None
+
+    def _propose(self, trajectory_px: np.ndarray, frame: Frame, ignore: np.ndarray | None,
+                 now: float) -> None:
+        waypoints = np.zeros((0, 3))
+        if not self.advisory:
+            waypoints = self._lift(trajectory_px, frame, ignore, now)
+            if waypoints is None:
+                return
+        self.proposal = Proposal(next(self._ids), now, np.asarray(trajectory_px).copy(),
+                                 waypoints)
+        self._last_skip = None
+        if self.metrics.ready_s is None:
+            self.metrics.ready_s = now
+        self.phase = Phase.PROPOSED
+        self._emit("proposal", now, proposal_id=self.proposal.id, waypoints=len(waypoints))
+
+    def _lift(self, trajectory_px: np.ndarray, frame: Frame, ignore: np.ndarray | None,
+              now: float) -> np.ndarray | None:
+        c = self.config
+        if c.mode == "closed-loop":
+            if self.reference.depth_mm is None:
+                self._skip("no depth of the tissue before the bleed", now)
+                return None
+            # Beyond the paper: the scope saw the tissue before blood covered it, so the
+            # closed loop sends the tip down through the blood to just above that tissue
+            # (clearance_mm), instead of skimming the surface it sees now.
+            depth = self.reference.depth_mm - c.clearance_mm
+            if self._descent_mm is not None:
+                depth = depth + self._descent_mm
+        else:
+            depth = self._depth(frame, ignore, now)
+            if depth is None:
+                return None
+        points_mm, _ = lift_path(trajectory_px, depth, self.camera, c.min_depth_mm,
+                                 c.max_depth_mm)
+        if len(points_mm) == 0:
+            self._skip("no valid depth along the path", now)
+            return None
+        waypoints = apply(self.calibration.T_base_camera, points_mm / 1000.0)
+        # Goals outside the workspace box (on the cavity's walls) are dropped like invalid
+        # depth, so the rest of the path can still be executed; the controller checks again.
+        low = np.asarray(self.control_params.workspace_min_m)
+        high = np.asarray(self.control_params.workspace_max_m)
+        waypoints = waypoints[np.all((waypoints >= low) & (waypoints <= high), axis=1)]
+        if len(waypoints) < 2:
+            self._skip("fewer than 2 goals inside the workspace", now)
+            return None
+        return waypoints
+
+    def _skip(self, reason: str, now: float) -> None:
+        """A ready trajectory that could not be proposed; recorded when the reason changes."""
+        if reason != self._last_skip:
+            self._last_skip = reason
+            self._emit("skipped", now, reason=reason)
+
+    def _emit(self, kind: str, now: float, **detail) -> None:
+        event = LoopEvent(kind, now, detail)
+        self.events.append(event)
+        if self.on_event is not None:
+            self.on_event(event)

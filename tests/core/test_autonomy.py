@@ -1,0 +1,196 @@
+"""The autonomy loop against in-memory ports: proposals, decisions, and every hold it makes."""
+
+import numpy as np
+import pytest
+
+from core.autonomy import AutonomyLoop, Decision, LoopConfig, Phase, auto_approve, wait
+from core.ports import OperatingState
+from tests.mocks.arm import FakeArm
+from tests.mocks.world import (
+    FakeValve,
+    FlatDepth,
+    ManualClock,
+    ScriptedCamera,
+    calibration,
+    growing_stream,
+)
+
+FRAMES = growing_stream(frames=150)
+
+
+def make_loop(hook=auto_approve, mode="paper", realtime=False, stall_at=None, depth_mm=100.0,
+              arm=True, valve=None, **arm_kwargs):
+    clock = ManualClock(realtime)
+    fake_arm = FakeArm(clock=clock.now_s, **arm_kwargs) if arm else None
+    loop = AutonomyLoop(ScriptedCamera(clock, FRAMES, stall_at=stall_at), calibration(), clock,
+                        arm=fake_arm, depth=FlatDepth(depth_mm), valve=valve or FakeValve(),
+                        config=LoopConfig(mode=mode), hook=hook)
+    return loop, clock, fake_arm
+
+
+def run(loop, clock, until, max_steps=3000):
+    for _ in range(max_steps):
+        loop.step()
+        if until(loop):
+            return
+        clock.t_s += 0.01
+    raise AssertionError(f"not reached in {max_steps} steps; events: {kinds(loop)}")
+
+
+def kinds(loop):
+    return [e.kind for e in loop.events]
+
+
+def executing(loop):
+    return loop.phase is Phase.EXECUTING and len(loop.arm.servos) >= 5
+
+
+def test_a_proposal_is_lifted_approved_executed_and_the_tip_rests():
+    offered = []
+
+    def approve(proposal):
+        offered.append(proposal)
+        return Decision.APPROVE
+
+    loop, clock, arm = make_loop(hook=approve)
+    run(loop, clock, lambda lp: "rested" in kinds(lp))
+    assert kinds(loop)[:4] == ["proposal", "valve", "execute", "executed"]
+    assert loop.metrics.executions == 1 and loop.phase is Phase.HOLDING  # the paper's one
+    # Goals on the flat tissue 100 mm under the camera: base z = -0.02 - 0.1 m.
+    np.testing.assert_allclose(offered[0].waypoints_base_m[:, 2], -0.12, atol=1e-6)
+    # The tip probed 5 mm below them (to within the 2 mm reach), never further.
+    servos = np.array(arm.servos)
+    assert -0.125 - 1e-6 <= servos[:, 2].min() <= -0.123 + 1e-6
+    assert loop.valve.is_open  # the tip rests at the source with the suction on
+
+
+def test_nothing_moves_without_an_approval():
+    loop, clock, arm = make_loop(hook=wait)
+    run(loop, clock, lambda lp: clock.t_s > 2.0)
+    assert loop.phase is Phase.PROPOSED and loop.proposal.executable
+    assert arm.servos == [] and not loop.valve.is_open
+
+
+def test_a_veto_waits_out_the_cooldown_then_proposes_anew():
+    seen = []
+
+    def veto(proposal):
+        seen.append((proposal.id, proposal.created_s))
+        return Decision.VETO
+
+    loop, clock, arm = make_loop(hook=veto)
+    run(loop, clock, lambda lp: len(seen) >= 2)
+    assert seen[1][0] == seen[0][0] + 1
+    assert seen[1][1] - seen[0][1] >= loop.config.veto_cooldown_s
+    assert arm.servos == []
+
+
+def _holds_with(loop, arm, reason_part):
+    assert loop.phase is Phase.HOLDING
+    assert reason_part in loop.fault
+    assert kinds(loop)[-1] == "fault" and reason_part in loop.events[-1].detail["reason"]
+    assert arm.calls[-1][0] == "hold"  # nothing was sent after the hold
+    assert not loop.valve.is_open
+
+
+def test_a_camera_that_stalls_mid_path_holds_the_arm():
+    loop, clock, arm = make_loop(stall_at=40)
+    run(loop, clock, lambda lp: lp.fault is not None)
+    _holds_with(loop, arm, "no camera frame")
+    before = len(arm.calls)
+    for _ in range(20):
+        clock.t_s += 0.01
+        loop.step()
+    assert len(arm.calls) == before
+
+
+def test_an_arm_that_faults_mid_path_is_held_and_the_reason_recorded():
+    loop, clock, arm = make_loop(fail_after=10)
+    run(loop, clock, lambda lp: lp.fault is not None)
+    _holds_with(loop, arm, "FAULT")
+    assert arm.state is OperatingState.FAULT and len(arm.servos) == 10
+
+
+def test_depth_that_is_nan_proposes_nothing_and_says_why():
+    loop, clock, arm = make_loop(depth_mm=np.nan)
+    run(loop, clock, lambda lp: "skipped" in kinds(lp))
+    run(loop, clock, lambda lp: clock.t_s > 2.0)
+    assert loop.proposal is None and loop.phase is Phase.DETECTING
+    assert kinds(loop).count("skipped") == 1  # recorded once, not every frame
+    assert "no valid depth" in loop.events[0].detail["reason"]
+    assert arm.servos == []
+
+
+def test_a_valve_that_fails_keeps_the_arm_still():
+    loop, clock, arm = make_loop(valve=FakeValve(fail=True))
+    run(loop, clock, lambda lp: lp.fault is not None)
+    assert "valve" in loop.fault and arm.servos == []
+    assert [e.detail.get("ok") for e in loop.events if e.kind == "valve"] == [False]
+
+
+def test_a_late_tick_on_the_wall_clock_holds():
+    loop, clock, arm = make_loop(realtime=True)
+    run(loop, clock, executing)
+    clock.t_s += 0.2  # the process was stalled
+    loop.step()
+    _holds_with(loop, arm, "control tick 2")
+
+
+def test_a_stale_pose_holds():
+    loop, clock, arm = make_loop()
+    run(loop, clock, executing)
+    measured_at = clock.t_s
+    arm.clock = lambda: measured_at  # the arm's reports stop coming
+    for _ in range(12):
+        clock.t_s += 0.01
+        loop.step()
+    _holds_with(loop, arm, "measured_cp is")
+
+
+def test_abort_holds_at_once_and_nothing_follows():
+    loop, clock, arm = make_loop(mode="closed-loop")
+    run(loop, clock, executing)
+    assert loop.abort("aborted by a test")
+    assert arm.calls[-1][0] == "hold" and loop.metrics.aborted
+    assert loop.phase is Phase.DETECTING and not loop.valve.is_open
+    sent = len(arm.servos)
+    loop.hook = wait
+    for _ in range(50):
+        clock.t_s += 0.01
+        loop.step()
+    assert len(arm.servos) == sent
+    assert [e.kind for e in loop.events if e.kind == "abort"] == ["abort"]
+
+
+def test_without_an_arm_proposals_are_advice_and_approval_is_declined():
+    loop, clock, _ = make_loop(arm=False)
+    assert loop.advisory
+    run(loop, clock, lambda lp: "declined" in kinds(lp))
+    declined = next(e for e in loop.events if e.kind == "declined")
+    assert declined.detail["reason"] == "no arm is connected"
+    assert "execute" not in kinds(loop)
+
+
+def test_closed_loop_takes_its_reference_from_the_first_frame():
+    loop, clock, _ = make_loop(mode="closed-loop", hook=wait)
+    loop.step()
+    assert kinds(loop)[0] == "reference"
+    np.testing.assert_allclose(loop.reference.depth_mm, 100.0, rtol=1e-5)
+    np.testing.assert_array_equal(loop.reference.image, FRAMES[0])
+
+
+def test_frames_of_the_wrong_size_are_a_fault_not_a_crash():
+    clock = ManualClock()
+    small = [f[:120, :160] for f in FRAMES]
+    arm = FakeArm(clock=clock.now_s)
+    loop = AutonomyLoop(ScriptedCamera(clock, small), calibration(), clock, arm=arm,
+                        depth=FlatDepth())
+    loop.step()
+    assert loop.phase is Phase.HOLDING and "160x120" in loop.fault
+
+
+def test_bad_loop_configs():
+    with pytest.raises(ValueError, match="mode"):
+        LoopConfig(mode="fast")
+    with pytest.raises(ValueError, match="frame_stall_s"):
+        LoopConfig(frame_stall_s=-1.0)
