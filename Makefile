@@ -4,7 +4,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO   := demo-out
 
-.PHONY: demo demo-detect test bench lint clean
+.PHONY: demo demo-detect test bench lint docs clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -30,8 +30,12 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m bench
 
+# The documentation site (docs/, mkdocs.yml) into site/.
+docs: $(STAMP)
+	$(PY) -m mkdocs build --strict
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 clean:
-	rm -rf $(VENV) $(DEMO) .pytest_cache test-out clearfield.db*
+	rm -rf $(VENV) $(DEMO) .pytest_cache test-out site clearfield.db*

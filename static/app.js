@@ -137,8 +137,10 @@ function draw() {
     g.arc((p[1] + .5) * sx, (p[0] + .5) * sy, 7, 0, 2 * Math.PI); g.fill(); g.stroke(); g.restore();
   };
   if ($("show-path").checked) {
-    line(h.trajectory, "#46d2ff", 2);
+    // One path only: the proposal's, which is what Approve executes; the detector's own
+    // (newer) path is drawn only while nothing is proposed, so the two are never confused.
     if (h.proposal) line(h.proposal.path_px, "#ff8c1a", 4, h.proposal.status === "open" ? [10, 6] : []);
+    else line(h.trajectory, "#46d2ff", 2, [3, 4]);
   }
   if ($("show-points").checked) { dot(h.start, "#3ee07a"); dot(h.end, "#ffd23f"); }
 }
@@ -154,7 +156,8 @@ function showState(state) {
   document.body.dataset.phase = phase;
   $("phase-text").textContent = state.phase_text || "";
   const p = state.proposal, open = p && p.status === "open";
-  $("approve").disabled = !open || ui.busy;
+  const advisory = Boolean(state.session && state.session.advisory);
+  $("approve").disabled = !open || ui.busy || advisory;
   $("veto").disabled = !open || ui.busy;
   const box = $("proposal");
   if (!p) {
@@ -164,15 +167,28 @@ function showState(state) {
     const left = Math.max(0, p.expires_s - state.figures.time_s);
     box.innerHTML = `<dl><dt>Proposal</dt><dd id="proposal-id"></dd>
       <dt>Status</dt><dd>${p.status}</dd>
-      <dt>Length</dt><dd>${p.length_mm.toFixed(0)} mm, ${p.waypoints} waypoints</dd>
-      <dt>Expected duration</dt><dd>${p.expected_duration_s.toFixed(1)} s</dd>
+      ${p.waypoints ? `<dt>Length</dt><dd>${p.length_mm.toFixed(0)} mm, ${p.waypoints} waypoints</dd>
+      <dt>Expected duration</dt><dd>${p.expected_duration_s.toFixed(1)} s</dd>`
+      : `<dt>Path</dt><dd>in the image only (no arm or depth)</dd>`}
+      ${advisory ? `<dt>Advisory</dt><dd class="advisory">no arm is connected: nothing can be executed</dd>` : ""}
       <dt>Age</dt><dd>${p.age_s.toFixed(1)} s${open ? ` (expires in ${left.toFixed(0)} s)` : ""}</dd></dl>`;
     $("proposal-id").textContent = p.id;
   }
-  const f = state.figures, arm = state.arm, trial = state.trial;
+  const f = state.figures, arm = state.arm, trial = state.trial, session = state.session;
+  if (session) {
+    $("session").textContent = `${session.source} · arm: ${session.arm}`;
+    $("session").dataset.advisory = String(session.advisory);
+    $("approve").title = session.advisory ? "No arm is connected: nothing can move" : "Approve (A)";
+  }
   if (f) {
     $("fig-blood").textContent = fmt(f.blood_area_pct, 1, "% of the view");
-    $("fig-remaining").textContent = `${f.liquid_remaining_ml.toFixed(1)} mL of ${f.liquid_injected_ml.toFixed(1)} mL injected`;
+    if (f.liquid_injected_ml !== undefined) {
+      $("fig-remaining-label").textContent = "Liquid in the cavity";
+      $("fig-remaining").textContent = `${f.liquid_remaining_ml.toFixed(1)} mL of ${f.liquid_injected_ml.toFixed(1)} mL injected`;
+    } else {
+      $("fig-remaining-label").textContent = "Frame";
+      $("fig-remaining").textContent = `${f.frame ?? "–"} (${f.frames_dropped} dropped)`;
+    }
     $("fig-suctioned").textContent = fmt(f.liquid_suctioned_pct, 1, "%");
     $("fig-react").textContent = fmt(f.time_to_react_s, 2, "s");
     $("fig-penetration").textContent = fmt(f.max_penetration_mm, 1, "mm");
@@ -180,9 +196,12 @@ function showState(state) {
   if (arm) {
     $("fig-arm").textContent = `${arm.state}${arm.is_homed ? ", homed" : ""}${phase === "EXECUTING" ? ", moving" : ", holding"}`;
     document.body.dataset.arm = phase === "EXECUTING" ? "moving" : "holding";
+  } else if (session) {
+    $("fig-arm").textContent = state.fault ? `held: ${state.fault}` : "none connected (advisory)";
   }
+  if (state.fault && arm) $("fig-arm").textContent += ` — held: ${state.fault}`;
   if (trial) {
-    $("fig-trial").textContent = `${trial.id} · ${trial.mode} · ${trial.injection} · ${trial.status} · t = ${trial.time_s.toFixed(1)} s`;
+    $("fig-trial").textContent = `${trial.id} · ${trial.mode} · ${session && session.kind === "video" ? "advisory" : trial.injection} · ${trial.status} · t = ${trial.time_s.toFixed(1)} s`;
   }
   if (state.last_event && state.last_event > ui.lastEvent) loadEvents();
 }
@@ -215,6 +234,10 @@ async function loadEvents() {
 async function decide(kind) {
   const p = ui.state && ui.state.proposal;
   if (!p || p.status !== "open") return;
+  if (kind === "approve" && ui.state.session && ui.state.session.advisory) {
+    say("No arm is connected: this proposal is advice, nothing can be executed.", "error");
+    return;
+  }
   ui.busy = true;
   try {
     const body = kind === "veto" ? { reason: "vetoed from the dashboard" } : undefined;

@@ -6,7 +6,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-FORBIDDEN_IN_CORE = {"sim", "app", "pybullet", "fastapi", "viser", "uvicorn", "torch"}
+FORBIDDEN_IN_CORE = {"sim", "app", "pybullet", "fastapi", "viser", "uvicorn", "torch", "rospy",
+                     "rclpy"}
 # The learned flow backend may import torch, but only inside its functions (lazily), so
 # that `import core` never loads it.
 LAZY_TORCH = {"core/flow_cnn.py"}
@@ -57,7 +58,8 @@ def test_the_lazy_torch_check_sees_module_level_imports(tmp_path):
 
 
 def test_importing_core_loads_no_outer_layer():
-    code = ("import sys, core, core.flow, core.pipeline, core.flow_cnn; "
+    code = ("import sys, core, core.flow, core.pipeline, core.flow_cnn, core.autonomy, "
+            "core.ports; "
             "core.flow.make_flow('cnn'); "
             "print(' '.join(sorted({m.split('.')[0] for m in sys.modules})))")
     loaded = set(subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True,

@@ -294,8 +294,14 @@ class Supervisor:
         session, wf = live.session, live.workflow
         now = session.time_s
         current = wf.current.summary(now) if wf.current is not None else None
+        text = PHASE_TEXT[wf.phase]
+        reason = live.error or session.end_reason()
+        if wf.phase is Phase.DONE and reason:
+            text = f"Finished: {reason}"
+        elif session.loop.fault:
+            text = f"Holding the arm: {session.loop.fault}"
         return {
-            "phase": str(wf.phase), "phase_text": PHASE_TEXT[wf.phase],
+            "phase": str(wf.phase), "phase_text": text,
             "last_event": self.last_event_seq,
             "trial": self._trial_view(live, with_metrics=False),
             "session": session.describe(),
@@ -454,7 +460,8 @@ class Supervisor:
 
     def _trial_view(self, live: _Live, with_metrics: bool = True) -> dict:
         view = {"id": live.id, "status": live.status, "error": live.error,
-                "time_s": live.session.time_s, **dataclasses.asdict(live.request)}
+                "time_s": live.session.time_s, **dataclasses.asdict(live.request),
+                **live.session.describe()}
         if with_metrics:
             view["metrics"] = self._metrics(live)
         return view

@@ -120,3 +120,54 @@ def test_keyboard_shortcuts(live_server, browser):
     kinds = [(e["kind"], e["proposal_id"]) for e in api.get("/api/events").json()]
     assert ("veto", first) in kinds and ("approve", second) in kinds
     assert ("abort", second) in kinds
+
+
+@pytest.fixture
+def video_server(tmp_path):
+    from app.web.settings import Settings
+    from tests.app.conftest import LiveServer
+    from tests.fixtures.bleed_video import write_bleed_video
+
+    path = tmp_path / "bleed.mp4"
+    write_bleed_video(path, seconds=20.0)
+    settings = Settings(token=TOKEN, db_path=str(tmp_path / "records.db"), viser_port=0,
+                        allowed_hosts=("127.0.0.1", "localhost"), source=str(path),
+                        arm="none", start_trial=True, expiry_s=60.0)
+    with LiveServer(settings) as server:
+        yield server
+
+
+ORANGE_PIXELS = """() => {
+  const c = document.getElementById('feed'), g = c.getContext('2d');
+  const d = g.getImageData(0, 0, c.width, c.height).data;
+  let n = 0;
+  for (let i = 0; i < d.length; i += 4)
+    if (d[i] > 220 && d[i + 1] > 110 && d[i + 1] < 170 && d[i + 2] < 70) n++;
+  return n;
+}"""
+
+
+@pytest.mark.slow
+def test_the_dashboard_advises_on_a_users_video(video_server, browser):
+    """The overlay on the user's own video, the proposal drawn as the one path, and Approve
+    refused in words: no arm is connected."""
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{video_server.url}/#token={TOKEN}")
+    page.wait_for_function("document.body.dataset.frames > 10", timeout=30_000)
+    session = page.text_content("#session")
+    assert "bleed.mp4" in session and "advisory" in session
+    page.wait_for_selector("#proposal-id", timeout=30_000)
+    # The proposal's path, orange, is drawn over the video frame.
+    wait_for(lambda: page.evaluate(ORANGE_PIXELS) > 50, 10, "the proposal drawn on the feed")
+    # Nothing to approve: the button stays off, and the panel says why (the API: 409).
+    assert page.is_disabled("#approve") and not page.is_disabled("#veto")
+    assert "no arm is connected" in page.text_content("#proposal")
+    page.keyboard.press("a")  # the shortcut cannot get round it
+    page.wait_for_timeout(300)
+    assert "Approved" not in page.text_content("#message")
+    assert page.text_content("#fig-arm") == "none connected (advisory)"
+    OUT.mkdir(exist_ok=True)
+    page.screenshot(path=str(OUT / "dashboard-video.png"), full_page=True)
+    assert errors == []

@@ -34,7 +34,8 @@ def test_serve_prints_its_address_and_runs_a_trial(tmp_path, token_from_env):
     process = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--viser-port",
          str(viser_port), "--db", str(tmp_path / "records.db"), "--mode", "paper"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path)
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path,
+        start_new_session=True)
     lines: list[str] = []
     try:
         deadline = time.monotonic() + 60
@@ -77,9 +78,12 @@ def test_serve_prints_its_address_and_runs_a_trial(tmp_path, token_from_env):
         late = httpx.post(f"{url}/api/proposals/{pid}/veto", headers=auth)
         assert late.status_code == 409 and "aborted" in late.json()["detail"]
     finally:
-        process.send_signal(signal.SIGINT)
+        # Ctrl-C as a terminal sends it: to the whole process group, the engine included.
+        os.killpg(process.pid, signal.SIGINT)
         output, _ = process.communicate(timeout=30)
-    assert process.returncode in (0, 130), output  # 130: the shell's code for Ctrl-C
+    assert process.returncode == 0, output
+    assert "Traceback" not in output and "KeyboardInterrupt" not in output, output
+    assert "ClearField supervision stopped." in output
     # The shutdown ran: the trial was ended and recorded, not left "running".
     with sqlite3.connect(tmp_path / "records.db") as db:
         rows = db.execute("SELECT status, error FROM trials").fetchall()
