@@ -15,6 +15,7 @@ nav:
   - REST API and live channel: api.md
   - The method: algorithm.md
   - Results: results.md
+  - The simulator: simulator.md
   - Safety: safety.md
   - Architecture: architecture.md
   - Development: development.md

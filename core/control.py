@@ -2,15 +2,11 @@
 
 Every control period (100 Hz) the tip's setpoint moves at most gamma_s = 0.75 mm along the
 straight line to the current goal (eqs. 12-13); a goal counts as reached once the tip is
-within 2 mm of it. At every waypoint the tool probes 5 mm along gravity and back, to make
-up for depth and tool-tracking errors.
+within 2 mm of it. At every waypoint the tool probes 5 mm along gravity and back. Every
+goal is checked against the joint limits and the workspace box before anything moves.
 
-Where this departs from the paper: the goals here are already in the base frame
-(`core.geometry.apply(T_base_camera, ...)` once, not per step as in eq. 13), which is the
-same while the camera-to-base estimate holds still; a straight tool through the RCM has no
-orientation to set (see core.kinematics), so "pointing along gravity" is not commanded.
-
-Positions are tip positions in the arm's base frame, in metres.
+Positions are tip positions in the arm's base frame, in metres; the goals arrive already
+in that frame. Where this departs from eq. 13: docs/algorithm.md.
 """
 
 from __future__ import annotations

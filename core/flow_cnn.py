@@ -1,26 +1,14 @@
 """Learned optical flow: a small coarse-to-fine CNN over the paper's l = 3 frames.
 
-The paper (Sec. III-A, IV-A) estimates flow with a pretrained CNN (Teney & Hebert) whose
-learned features tolerate the endoscope's irregular lighting; no such weights can be had
-offline, so ClearField trains its own network on its simulator (``clearfield train
-flow``, sim/flowdata.py) and ships the weights in ``core/weights/``.
+`CNNFlow` is core.flow's `cnn` backend, on the weights shipped in ``core/weights/``
+(``clearfield train flow`` makes them). The network is plain functions of a parameter
+dict (`encode`, `decode`, `forward`; no ``nn.Module``), so torch is imported only inside
+functions and ``import core`` stays torch-free.
 
-The network, written as plain functions of a parameter dict (no ``nn.Module``, so that
-torch is imported only inside functions and ``import core`` stays torch-free):
-
-- each frame is normalised by its own mean and standard deviation (an exposure flicker
-  multiplies a frame by a gain, which this removes), then a shared encoder gives
-  features at 1/2, 1/4 and 1/8 of the frame;
-- at 1/8, cost volumes of the middle frame against the newest and against the oldest
-  frame (displacements up to +-4 cells, +-32 px) and the middle frame's features give
-  the flow at 1/8;
-- at 1/4 and 1/2 the newest frame's features are warped by the upsampled flow (the
-  oldest by its negation), smaller cost volumes give a residual;
-- the 1/2 flow is upsampled bilinearly to the frame (x2 in size and value).
-
-Output: flow from ``frames[-2]`` to ``frames[-1]`` in px per frame at the resolution of
-the frames given, the units of every other backend (core.flow), so gamma_o means the
-same thing.
+Input: grayscale frames, oldest first. Output: flow from ``frames[-2]`` to ``frames[-1]``
+in px per frame at the resolution of the frames given, (dx, dy) as in core.flow, so
+gamma_o means the same thing as for the other backends. The layers, and why ClearField
+trains its own network: docs/algorithm.md.
 """
 
 from __future__ import annotations

@@ -1,9 +1,5 @@
 """From image to 3D: pinhole camera, rigid transforms, lifting a suction path, stereo depth.
 
-Sec. IV-D turns the image-space suction path into 3D goals with a per-pixel depth (PSMNet
-in the paper, OpenCV's semi-global block matching here, or the simulator's depth map),
-then maps them into the arm's base frame with `T_base_camera`.
-
 Conventions:
     Pixels are (row, col) with integer coordinates at pixel centres (col = u, row = v in
     OpenCV's terms). The camera frame is OpenCV's: x right, y down, z forward, and depth

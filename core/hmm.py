@@ -1,19 +1,12 @@
 """Per-pixel hidden Markov filter of blood detections over time (Sec. III-B).
 
-Each pixel p carries P(p_t = b | z_1:t), the posterior probability that it is blood.
-A frame's flow magnitude gives a binary detection z_t = |O_t(p)| > gamma_o
-(Sec. III-A); the filter predicts with the spreading motion model of eq. (9)
-and updates with the detection likelihoods of eq. (8).
-
-Beyond the paper, `update_soft` takes per-pixel likelihoods P(o | b) and P(o | not b) of
-whatever was observed (a learned observation model, core.observation) in place of the two
-constants of a binary detection; `update` is its special case and gives the same numbers.
-
-Eq. (10) gives P(k_t | z_1:t), the probability that at least one neighbour is
-blood, as an inclusion-exclusion sum. Under the paper's own assumption that
-pixels are independent, that sum equals 1 - prod_i (1 - P(q_i)) exactly; this
-module uses the closed form (one product per neighbour instead of 2^|A_p|
-terms) and the tests check it against a literal inclusion-exclusion sum.
+Each pixel p of the working grid, (row, col), carries P(p_t = b | z_1:t), a float in
+[0, 1]: the posterior probability that it is blood. `detect` gives the binary detection
+z_t = |O_t(p)| > gamma_o (Sec. III-A); `predict` spreads blood with the motion model of
+eq. (9), eq. (10) in its exact closed form 1 - prod(1 - P(q_i)); `update` fuses a
+detection with the likelihoods of eq. (8); `update_soft` fuses per-pixel likelihoods of
+any observation (core.observation), `update` being its special case. Why the closed form,
+and the other departures from the paper: docs/algorithm.md.
 """
 
 from __future__ import annotations

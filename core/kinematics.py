@@ -2,19 +2,15 @@
 
 The dVRK's modified Denavit-Hartenberg chain (shared/DVRK.md, from its PSM.json): outer
 yaw q1, outer pitch q2 about the remote centre of motion (RCM), insertion q3 along the
-shaft. The base frame's origin is the RCM; at q = 0 the shaft points along -z.
-
-The suction-irrigator tool is straight and rigid, `TOOL_LENGTH_M` = 0.4162 m from the
-instrument's mounting point to its tip (the shaft length of the dVRK's large needle driver,
-d = 0.4162 m of its roll joint, without a wrist). So the tip lies on the shaft at
+shaft. The base frame's origin is the RCM; at q = 0 the shaft points along -z. The tip
+lies on the shaft at
 
     L = q3 - 0.4318 + TOOL_LENGTH_M   (m from the RCM)
 
-and, with the dVRK's 45 mm minimum from the RCM (+2 mm buffer), q3 >= 0.0626 m.
-A straight tool through an RCM has no orientation of its own: its axis always runs from
-the RCM to the tip, so "pointing along gravity" is best met right below the RCM.
-
-Units: metres and radians here (the dVRK's); callers in mm convert at the boundary.
+and q3 >= 0.0626 m keeps it the dVRK's 45 mm (+2 mm) from the RCM. `ik_tip` is closed-form
+and raises IKError beyond the joint limits (nothing is clipped). Units: metres and radians
+(the dVRK's); callers in mm convert at the boundary. The tool, and why it has no
+orientation to command: docs/algorithm.md.
 """
 
 from __future__ import annotations

@@ -1,33 +1,13 @@
 """A learned observation model for the HMM: P(flowing blood | what a pixel shows), beyond the paper.
 
-The paper observes a pixel through one bit, z = |flow| > gamma_o (Sec. III-A), with two
-constant likelihoods (eq. 8). Here a tiny multilayer perceptron (pure numpy at inference)
-reads a few features per pixel at the working resolution, all of which the pipeline has
-or computes in well under a millisecond:
-
-    0  log(1 + |flow| / 0.1)                      flow magnitude, px/frame
-    1  log(1 + box(|flow|) / 0.1)                 the same, averaged over a 5x5 box
-    2  |box(flow)| / (box(|flow|) + 0.05)         direction consistency in the box, [0, 1)
-    3  R / (R + G + B + 1)                        red ratio of the working-size colour frame
-    4  (max - min) / (max + 1) of B, G, R         saturation
-    5  max(B, G, R) / 255                         brightness
-    6  log10(texture + 1e-6)                      core.flow.texture_strength
-    7  box(|gray_t - gray_t-1|) / 255             temporal difference, 5x5 box
-
-and predicts q = P(b | features), b meaning *flowing* blood, trained (`clearfield train
-observation`, app.lab.train_observation) on simulated sequences whose labels are the
-ground-truth blood masks where the blood's own image motion exceeds 0.05 px/frame (still
-pools are in the training set and labelled not b). It is trained on DIS flow with
-PipelineConfig()'s parameters; the other backends' flow feeds it uncalibrated. Each
-feature is standardised with the training set's mean and spread, stored with the weights.
-
-From q to the HMM's soft evidence (`likelihoods`): with pi the fraction of blood pixels
-in the training samples, Bayes' rule gives P(f | b) / P(f) = q / pi and
-P(f | not b) / P(f) = (1 - q) / (1 - pi); `core.hmm.update_soft` needs the two only up
-to the common factor P(f). Neighbouring pixels' features overlap (the boxes, the flow's
-own smoothing), so their evidence is not independent as the HMM assumes; the ratio is
-therefore raised to `ObservationParams.evidence_power` (<= 1 tempers it) and clipped to
-[1 / max_ratio, max_ratio].
+`features` computes eight features per pixel at the working resolution (`FEATURE_NAMES`:
+flow magnitude, the same over a 5x5 box, direction consistency, red ratio, saturation,
+brightness, texture strength, temporal difference); `blood_probability` runs a small
+multilayer perceptron (numpy) on them and gives q = P(b | features) in [0, 1], b meaning
+*flowing* blood; `likelihoods` turns q into the soft evidence that `core.hmm.update_soft`
+fuses, a likelihood ratio tempered and clipped by `ObservationParams`. Arrays are
+(row, col) on the working grid. The features' formulas, the training data and why the
+evidence is tempered: docs/algorithm.md.
 """
 
 from __future__ import annotations

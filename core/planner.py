@@ -1,19 +1,10 @@
 """Suction path planning, Algorithm 2: Dijkstra with an erosion-based clearance reward.
 
-Plain shortest paths hug the edges of the blood region; the clearance reward
-pulls the path to the middle of the stream, where the suction tool removes the
-most blood. Pixels are (row, col) on the planning grid (the probability map's
-resolution).
-
-Departures from the paper's listing, each deliberate:
-- Relaxation compares D(q) with D(u) + ||q - u|| - R(q); the listing omits D(u),
-  which would not be Dijkstra's algorithm at all (a typo).
-- Back-tracking follows K(u); the listing reads K(p), an undefined name (a typo).
-- The returned path starts at s_t itself (the listing stops before it): the
-  tool has to be sent to the start point first.
-- The search runs in scipy's compiled Dijkstra over the region's pixel graph
-  instead of a per-pixel argmin over D, which is O(n^2); same result, and it
-  keeps the planner within a few ms at 160x120.
+The clearance reward pulls the path off the edges of the blood region to the middle of the
+stream, where the suction tool removes the most blood. Pixels are (row, col) on the
+planning grid (the probability map's resolution); a path runs from the start point s_t,
+included, to the end point. Where this departs from the paper's listing (two typos fixed,
+the start point kept, scipy's compiled Dijkstra): docs/algorithm.md.
 """
 
 from __future__ import annotations

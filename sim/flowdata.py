@@ -1,24 +1,14 @@
 """Training data for learned optical flow: triplets of endoscope-like frames with exact flow.
 
-Each sample is three grayscale frames at the detector's working resolution (the paper's
-l = 3) and the ground-truth flow from the middle frame to the last, for everything that
-moves: tissue heaved and deformed by respiration or a moving scope, blood whose surface
-texture is carried by its own velocity on top of the tissue's, metal instruments moving
-rigidly, and (sometimes) textured objects flying over the field, FlyingChairs-like, so
-that the network learns motion in general and not only what blood looks like. Lighting
-breaks brightness constancy as in vivo: the vignette is fixed to the scope, exposure
-flickers frame to frame, highlights on instruments twinkle, sensor noise is fresh.
+Each `FlowSample` is three grayscale frames at the detector's working resolution (the
+paper's l = 3) and the ground-truth flow from the middle frame to the last, for everything
+that moves (tissue, the blood's surface, instruments, flying objects).
+`FlowDataGenerator` draws them from disjoint random streams (`STREAMS`: train, validation,
+test) and never touches the benchmark scenes or their seeds. What the samples show, and
+the motion model that makes their flow exact: docs/simulator.md.
 
-Nothing here touches the benchmark scenes (sim.scenes, sim.field) or their seeds: the
-appearance layers of sim.appearance are drawn from a generator keyed by (seed, stream).
-
-Motion model: the middle frame (tau = 0) shows canvas point p at pixel p - offset; frame
-tau shows it at P_tau(p) = c + (1 + k tau) R(theta tau)(p - c) + d_tau tau + L(p) tau, a
-similarity about the view centre plus a smooth local deformation L. The flow from tau = 0
-to tau = 1 is then P_1(p) - p, exact; frames -1 and +1 are rendered through the inverse
-of P_tau (fixed-point iteration, the deformation being smooth and small).
-
-Pixels are (row, col) internally; the flow handed out is (dx, dy) as OpenCV writes it.
+Pixels are (row, col) internally; the flow handed out is (dx, dy) px per frame, as OpenCV
+writes it.
 """
 
 from __future__ import annotations

@@ -2,29 +2,11 @@
 
 Each cell holds a blood depth (mm) over a fixed tissue surface (mm, higher = up against
 gravity), joined to its 4 neighbours by virtual pipes (O'Brien & Hodgins 1995; Mei et al.
-2007). Per sub-step: (1) each outflow flux (mm^3/s, >= 0) gains ``dt * g * A / l`` times the
-drop in total height (terrain + depth) towards that neighbour (pipe length ``l``), then feels an
-implicit drag; (2) a cell whose outflows would drain more than it holds has them all scaled
-down by one factor (depths stay >= 0); (3) depths change by inflow minus outflow. Each flux
-value leaves one cell and enters its neighbour: volume is conserved to float64 rounding. The
-grid border is a wall (closed cavity), so ``lost_ml`` stays 0.
-
-Departures from Mei et al., for thin films: the cross-section is ``A = cell_mm * min(depth,
-cell_mm)`` of the cell the flux leaves (Mei: ``cell_mm**2``), and the drag rate is
-``damping_per_s + 3 nu / depth^2`` (laminar film friction). Without them any film moves one
-cell per sub-step (240 mm/s) whatever the slope; with them a ~1 mm stream runs ~20 mm/s down a
-2 % slope and ~60 mm/s down 15 %, and a drained slope keeps a thin, creeping wet film.
-
-Stability (derived, then measured): linearised about a wet state, the net flux ``f_ij - f_ji``
-through a face gains ``gamma * g * A / l * dh`` per second, ``gamma = 1`` while one pipe of the
-pair is shut and 2 while the flow reverses (one pipe slows as the other opens). With
-``dh/dt = -div(F) / cell^2`` this gives ``d2h/dt2 = -(gamma g A / (l cell^2)) L h``, ``L`` the
-4-neighbour graph Laplacian (eigenvalues <= 8). Fluxes from old depths, then depths from new
-fluxes, is symplectic Euler, stable for ``omega_max * dt <= 2``; with ``A <= cell^2``:
-``dt <= sqrt(l / (4 g))``, 5.05 ms for 1 mm cells (the implicit drag only widens it). Measured
-(wet basin, dam break, lake in a bowl, damped or not): stable at 1.00x, blowing up at 1.05x.
-Sub-steps use 0.85x (4.29 ms, 8 per 1/30 s frame). Waves deeper than ``cell_mm`` travel at
-``sqrt(g * cell_mm)`` (99 mm/s), not ``sqrt(g * depth)``: the pipe model's usual simplification.
+2007) that carry outflow fluxes (mm^3/s, >= 0). Sources add blood (mL/s, up to a total in
+mL), sinks (the suction tip) remove it; volume is conserved to float64 rounding, and the
+grid border is a wall (closed cavity). `step` sub-steps under a derived stability bound.
+The method, its departures from Mei et al. for thin films and the bound:
+docs/simulator.md.
 
 Coordinates are (row, col) cells; velocities are (row, col) components in mm/s.
 """

@@ -1,19 +1,10 @@
 """A simulated da Vinci PSM with ClearField's straight suction tool, on PyBullet.
 
-`SimPSM` is the simulated hardware on the URDF in `sim/psm.urdf` (authored from the dVRK's
-DH table; see its header), with the dVRK's operating states and CRTK command names;
-`sim.world.SimArm` puts it behind the loop's arm port (`core.arm.Arm`, timestamped reads).
-How the joints are driven: kinematically. Each `tick` writes the
-joint setpoint into PyBullet with `resetJointState`, so by default the measured tip is exactly
-where it was commanded at the end of every control period, with no lag beyond that period and
-no overshoot, whatever the physics settings. `tracking_time_constant_s` > 0 makes the joints
-trail the setpoint as a first-order lag instead (a real PSM's PID does not reach a servo
-setpoint within one period; the dVRK publishes no figure for how far it trails, so the default
-stays 0, and `python -m bench suction_diagnosis` measures what a lag would change). `tick`
-never steps the physics (the caller owns the client and may share it); in case the caller
-steps it, position motors hold the joints where `tick` put them. The shaft keeps its
-collision shape, so contacts can be queried, but they do not push the arm (a real PSM is
-stiff against tissue too).
+`SimPSM` is the simulated hardware on the URDF in `sim/psm.urdf`, with the dVRK's operating
+states and CRTK command names; `sim.world.SimArm` puts it behind the loop's arm port
+(`core.arm.Arm`, timestamped reads). `tick(dt_s)` drives the joints kinematically, exactly
+to the setpoint by default or as a first-order lag (`tracking_time_constant_s`), and never
+steps the physics. How it is driven, and why: docs/simulator.md.
 
 Units: metres and radians; Cartesian positions are tip positions in the arm's base (RCM)
 frame unless a name says `world`.

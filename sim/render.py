@@ -5,13 +5,7 @@ gravity, i.e. down into the tissue; a terrain height h is the point z = -h. The 
 frame is OpenCV's (x right, y down, z forward); the scope looks straight down, so its
 rotation is the identity and `T_world_camera` is a pure translation. The right camera of
 the stereo pair sits `baseline_mm` along the left camera's x axis (a rectified pair).
-
-Rendering goes from the fluid's grid to the image through per-pixel maps computed once:
-where each pixel's ray meets the tissue (fixed-point ray casting of the height field) and
-how far away that is. The static look (tissue, stains, highlights, vignetting) is
-composited once per camera; each frame adds blood of the fluid's depth, whose surface
-texture is carried by the fluid's velocity as seen in the image, then exposure flicker
-and sensor noise.
+Images are uint8 (H, W, 3) BGR. How a frame is rendered: docs/simulator.md.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The supervision app: `create_app` builds it; `serve` runs it with the simulated field."""
+"""The supervision app: `create_app(settings, supervisor)` builds it; `app.web.serve` runs it."""
 
 from __future__ import annotations
 

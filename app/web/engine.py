@@ -1,15 +1,11 @@
-"""The trial loop in a process of its own, so the web server never holds its interpreter.
+"""The supervision session in its own process, so the web server never holds its interpreter.
 
-The 100 Hz control loop and the web server serving ten clients do not fit in one Python
-interpreter on two cores: they share its lock, and the loop misses its period. `clearfield
-serve` therefore runs the `Supervisor` (the trial, its workflow, the records, the 3D view)
-in an engine process, and the web server talks to it through `EngineClient`, which has the
-Supervisor's methods:
-
-- commands (start_trial, approve, veto, abort, and the reads) go over one pipe, one at a
-  time, and come back with the result or the very exception the Supervisor raised;
-- frame packets and state snapshots come back over a second pipe, in the engine's order:
-  each frame is still encoded once, in the engine, and handed to the server's `FrameHub`.
+`clearfield serve` runs the `Supervisor` (the session, its workflow, the records, the 3D
+view) in an engine process; the web server talks to it through `EngineClient`, which has
+the Supervisor's methods (`COMMANDS`). Commands go over one pipe, one at a time, and come
+back with the result or the very exception raised; frame packets and state snapshots come
+back over a second, each frame encoded once, in the engine. The engine ignores SIGINT: the
+server stops it. Why a second process: docs/architecture.md.
 """
 
 from __future__ import annotations

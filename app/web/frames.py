@@ -1,14 +1,10 @@
 """The video feed: each frame encoded once for every client; a slow client gets the newest.
 
 A `FramePacket` is what the dashboard draws: the endoscope frame as JPEG, the detector's
-layers as one small PNG (R: posterior P(blood) x 255, G: the largest region, B: pixel age scaled to
-0..255) at the pipeline's working resolution, and the points and paths in input pixels.
-Its wire form (one WebSocket binary message) is
-
-    uint32 big-endian header length | header JSON (UTF-8) | JPEG | PNG
-
-with the JPEG's length in the header. The `FrameHub` keeps only the newest packet: a
-reader that falls behind skips to it, so nobody ever receives a backlog.
+layers as one small PNG at the pipeline's working resolution, and the points and paths in
+(row, col) input pixels; `encode_packet` makes one and `split_packet` reads its wire form
+back. The `FrameHub` keeps only the newest packet: a reader that falls behind skips to it,
+so nobody ever receives a backlog. The wire format: docs/api.md.
 """
 
 from __future__ import annotations

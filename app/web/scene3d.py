@@ -1,25 +1,16 @@
 """The supervision app's 3D view: the surgical field and the PSM in viser, read from a Trial.
 
-What it shows: the PSM from `sim/psm.urdf` (`viser.extras.ViserUrdf` on yourdfpy) at the
-arm's measured joints; the cavity's tissue as a decimated height-field mesh with the blood
-lying on it; the proposed 3D path while a proposal is open or executing (start green, end
-orange); the path the tip has executed, one stroke per execution; the endoscope's frustum
-with its latest frame on it; and the RCM.
+`FieldView3D` shows the PSM (`sim/psm.urdf` via `viser.extras.ViserUrdf`) at its measured
+joints, the cavity's tissue with the blood lying on it, the proposed and the executed
+paths, the endoscope's frustum with its latest frame, and the RCM. It reads the trial and
+never changes it; the heavy uploads go out at most `ViewParams.heavy_rate_hz` times a second.
 
-The view reads the trial's state and never changes or computes it: it only turns what it
-reads into scene nodes. The arm's joints go out on every `update` (when they changed); the
-heavy uploads (the blood mesh, the endoscope image, the growing executed path) at most
-`ViewParams.heavy_rate_hz` times a second, so ten browsers stay cheap. Each client gets
-every message once; nothing is encoded per client.
+Frames and units: viser's world is the trial's world frame in metres (x along the image's
+columns, y along its rows, z down along gravity, so the scene's up is -z); the arm's base
+frame (m, origin at the RCM, z up) is placed with `trial.world.T_world_base_m`.
 
-Frames and units: viser's world is the trial's world frame in metres: x along the image's
-columns, y along its rows, z down along gravity. The scene's up direction is therefore -z,
-so gravity points down on screen. The arm's base frame (metres, origin at the RCM, z up)
-is placed with `trial.world.T_world_base_m`.
-
-Threads: `update` and `reset` may come from any thread; they serialise on a lock. They
-read the trial, so call them from the thread that ticks it, or between ticks, and not
-after `trial.close()` (the arm can no longer be read): reset to the new trial first.
+Threads: `update` and `reset` serialise on a lock but read the trial: call them between
+its ticks, and not after `trial.close()` (reset to the new trial first).
 """
 
 from __future__ import annotations
