@@ -83,7 +83,7 @@ class VideoFileSource(FrameSource):
         due = int(np.floor((self.clock.now_s() - self._start_s) * self._fps + 1e-9))
         if due < self._index:
             return None
-        pair = None
+        pair, read = None, 0
         while self._index <= due:
             pair = self._next_pair()
             if pair is None:
@@ -97,9 +97,10 @@ class VideoFileSource(FrameSource):
                 if pair is None:
                     self._ended = True
                     return None
-                due = 0
+                due, read = 0, 0
             self._index += 1
-        self.dropped += max(0, due - (self._index - 1))
+            read += 1
+        self.dropped += read - 1  # frames the loop was too slow for
         left, right = pair
         frame = Frame(left, self.clock.now_s(), self._count, right=right)
         self._count += 1

@@ -18,7 +18,7 @@ from app.web.api.deps import Reader
 from app.web.frames import FrameHub
 from app.web.settings import Settings
 from app.web.store import Store
-from app.web.supervisor import TRIAL_SCENES, Supervisor, TrialRequest
+from app.web.supervisor import TRIAL_SCENES, Supervisor
 from core.autonomy import MODES
 
 __all__ = ["STATIC_DIR", "create_app"]
@@ -46,9 +46,7 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
     async def lifespan(app: FastAPI):
         supervisor.start()
         if settings.start_trial:
-            supervisor.start_trial(TrialRequest(
-                scene=settings.scene, injection=settings.injection, seed=settings.seed,
-                mode=settings.mode, realtime=not settings.headless))
+            supervisor.start_trial(settings.trial)
         yield
         supervisor.stop()
 

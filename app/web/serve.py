@@ -11,6 +11,7 @@ import logging
 import os
 import sys
 
+from app.web.session import MODES, SourceSpec, TrialRequest
 from app.web.settings import TOKEN_ENV, Settings
 
 __all__ = ["ServerThread", "add_parser", "serve"]
@@ -30,12 +31,14 @@ def add_parser(commands) -> None:
     p.add_argument("--loop", action="store_true", help="replay a video file at its end")
     p.add_argument("--calibration", metavar="FILE", help="a calibration JSON (intrinsics, "
                    "T_base_camera_m, workspace, baseline_mm)")
-    p.add_argument("--scene", default="cavity", help="the scene (default: cavity)")
-    p.add_argument("--injection", default="top-left", help="where the blood comes from")
-    p.add_argument("--mode", choices=("paper", "closed-loop"), default="closed-loop",
+    p.add_argument("--scene", default=TrialRequest.scene,
+                   help=f"the scene (default: {TrialRequest.scene})")
+    p.add_argument("--injection", default=TrialRequest.injection,
+                   help="where the blood comes from")
+    p.add_argument("--mode", choices=MODES, default=TrialRequest.mode,
                    help="paper: one trajectory; closed-loop (default): propose while blood "
                    "remains")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=TrialRequest.seed)
     p.add_argument("--host", default="127.0.0.1", help="bind address (default: loopback only)")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--viser-port", type=int, default=8080, help="the 3D view's port (0: none)")
@@ -55,16 +58,15 @@ def _cmd(args: argparse.Namespace) -> int:
         if args.allow_host else ()
     arm = args.arm or ("sim" if args.source == "sim" else "none")
     viser_port = args.viser_port if args.source == "sim" else 0  # the 3D view shows the sim
+    spec = SourceSpec(args.source, args.right, arm, args.loop, args.calibration)
+    spec.check()
+    trial = TrialRequest(scene=args.scene, injection=args.injection, seed=args.seed,
+                         mode=args.mode, realtime=not args.headless)
+    if spec.simulated:
+        trial.validate()
     settings = Settings(host=args.host, port=args.port, viser_port=viser_port,
-                        db_path=args.db, allowed_hosts=hosts, scene=args.scene,
-                        injection=args.injection, mode=args.mode, seed=args.seed,
-                        headless=args.headless, start_trial=not args.no_trial,
-                        source=args.source, right=args.right, arm=arm, loop_video=args.loop,
-                        calibration=args.calibration)
-    from app.web.session import TrialRequest
-    settings.spec.check()
-    if settings.spec.simulated:
-        TrialRequest(scene=args.scene, injection=args.injection, mode=args.mode).validate()
+                        db_path=args.db, allowed_hosts=hosts, trial=trial, spec=spec,
+                        start_trial=not args.no_trial)
     return serve(settings)
 
 

@@ -22,7 +22,7 @@ from core.ports import Calibration, Clock, SteppingClock, StereoDepth, WallClock
 from sim.scenes import get_scene
 from sim.trial import Trial, TrialConfig
 
-__all__ = ["ARMS", "TRIAL_SCENES", "SimSession", "SourceSpec", "TrialRequest",
+__all__ = ["ARMS", "MODES", "TRIAL_SCENES", "SimSession", "SourceSpec", "TrialRequest",
            "TrialRequestError", "VideoSession", "make_session"]
 
 TICK_S = 0.01  # one control period

@@ -8,6 +8,8 @@ import os
 import secrets
 from dataclasses import dataclass, field
 
+from app.web.session import SourceSpec, TrialRequest
+
 __all__ = ["Settings"]
 
 TOKEN_ENV = "CLEARFIELD_TOKEN"
@@ -26,9 +28,10 @@ class Settings:
             and 127.0.0.1 by default.
         expiry_s: an undecided proposal expires after this long (simulated seconds).
         cooldown_s: after a veto, the next proposal waits this long.
-        scene, injection, mode, seed, headless: the trial started with the server.
-        source, right, arm, loop_video, calibration: what is supervised (see
-            app.web.session.SourceSpec): the simulated cavity by default.
+        trial: the trial started with the server (app.web.session.TrialRequest).
+        spec: what is supervised (app.web.session.SourceSpec): the simulated cavity by
+            default, or a video or camera with no arm.
+        start_trial: start `trial` when the server starts.
     """
 
     host: str = "127.0.0.1"
@@ -40,28 +43,14 @@ class Settings:
     allowed_hosts: tuple[str, ...] = ()
     expiry_s: float = 30.0
     cooldown_s: float = 2.0
-    scene: str = "cavity"
-    injection: str = "top-left"
-    mode: str = "closed-loop"
-    seed: int = 0
-    headless: bool = False
+    trial: TrialRequest = TrialRequest()
+    spec: SourceSpec = SourceSpec()
     start_trial: bool = True
-    source: str = "sim"
-    right: str | None = None
-    arm: str = "sim"
-    loop_video: bool = False
-    calibration: str | None = None
 
     def __post_init__(self) -> None:
         if len(self.token) < 16:
             raise ValueError(f"the access token must have at least 16 characters "
                              f"(${TOKEN_ENV} has {len(self.token)})")
-
-    @property
-    def spec(self):
-        from app.web.session import SourceSpec
-
-        return SourceSpec(self.source, self.right, self.arm, self.loop_video, self.calibration)
 
     @property
     def hosts(self) -> list[str]:

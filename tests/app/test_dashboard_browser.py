@@ -124,6 +124,7 @@ def test_keyboard_shortcuts(live_server, browser):
 
 @pytest.fixture
 def video_server(tmp_path):
+    from app.web.session import SourceSpec
     from app.web.settings import Settings
     from tests.app.conftest import LiveServer
     from tests.fixtures.bleed_video import write_bleed_video
@@ -131,8 +132,8 @@ def video_server(tmp_path):
     path = tmp_path / "bleed.mp4"
     write_bleed_video(path, seconds=20.0)
     settings = Settings(token=TOKEN, db_path=str(tmp_path / "records.db"), viser_port=0,
-                        allowed_hosts=("127.0.0.1", "localhost"), source=str(path),
-                        arm="none", start_trial=True, expiry_s=60.0)
+                        allowed_hosts=("127.0.0.1", "localhost"),
+                        spec=SourceSpec(str(path), arm="none"), start_trial=True, expiry_s=60.0)
     with LiveServer(settings) as server:
         yield server
 

@@ -14,6 +14,7 @@ import httpx
 import numpy as np
 import pytest
 
+from app.web.session import SourceSpec
 from app.web.settings import Settings
 from tests.app.conftest import AUTH, TOKEN, LiveServer, wait_for
 from tests.fixtures.bleed_video import write_bleed_video
@@ -29,8 +30,9 @@ def video(tmp_path_factory):
 @pytest.fixture
 def video_server(tmp_path, video):
     settings = Settings(token=TOKEN, db_path=str(tmp_path / "records.db"), viser_port=0,
-                        allowed_hosts=("127.0.0.1", "localhost"), source=str(video[0]),
-                        arm="none", start_trial=True, expiry_s=60.0, cooldown_s=0.5)
+                        allowed_hosts=("127.0.0.1", "localhost"),
+                        spec=SourceSpec(str(video[0]), arm="none"), start_trial=True,
+                        expiry_s=60.0, cooldown_s=0.5)
     with LiveServer(settings) as server:
         yield server
 
@@ -82,7 +84,7 @@ def test_auto_approve_is_refused_on_a_video(tmp_path, video):
     from app.web.application import create_app
 
     settings = Settings(token=TOKEN, db_path=str(tmp_path / "r.db"), viser_port=0,
-                        allowed_hosts=("testserver",), source=str(video[0]), arm="none",
+                        allowed_hosts=("testserver",), spec=SourceSpec(str(video[0]), arm="none"),
                         start_trial=False)
     with TestClient(create_app(settings)) as client:
         answer = client.post("/api/trials", headers=AUTH, json={"auto_approve": True})

@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.web.session import TrialRequest
 from core.autonomy import Mode
 
 __all__ = ["AbortResult", "Decided", "Health", "TrialCreate", "TrialCreated", "VetoBody"]
@@ -16,16 +17,19 @@ class Health(BaseModel):
 
 
 class TrialCreate(BaseModel):
+    """A trial to start: the wire form of app.web.session.TrialRequest (its defaults)."""
+
     model_config = ConfigDict(extra="forbid")
 
-    scene: str = Field("cavity", description="the scene; GET /api/state lists the valid ones")
-    injection: str = Field("top-left", description="where the blood comes from")
-    seed: int = Field(0, ge=0, le=2**31 - 1)
-    mode: Mode = Field(
-        "closed-loop", description="paper: one trajectory; closed-loop: keep going")
-    auto_approve: bool = Field(False, description="approve every proposal at once: the "
-                               "simulated arm only")
-    realtime: bool = Field(True, description="pace the simulation to the wall clock")
+    scene: str = Field(TrialRequest.scene,
+                       description="the scene; GET /api/config lists the valid ones")
+    injection: str = Field(TrialRequest.injection, description="where the blood comes from")
+    seed: int = Field(TrialRequest.seed, ge=0, le=2**31 - 1)
+    mode: Mode = Field(TrialRequest.mode,
+                       description="paper: one trajectory; closed-loop: keep going")
+    auto_approve: bool = Field(TrialRequest.auto_approve, description="approve every proposal "
+                               "at once: the simulated arm only")
+    realtime: bool = Field(TrialRequest.realtime, description="pace the loop to the wall clock")
 
 
 class TrialCreated(BaseModel):
