@@ -42,6 +42,7 @@ class CameraSource(FrameSource):
         if self._newest is None:
             self.close()
             raise InputError(f"camera {index} gave no frame within 5 s")
+        self._shape = self._newest.shape
 
     @staticmethod
     def _open(index: int) -> cv2.VideoCapture:
@@ -49,6 +50,11 @@ class CameraSource(FrameSource):
         if not capture.isOpened():
             raise InputError(f"camera {index}: OpenCV cannot open it")
         return capture
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of the camera's frames, from its first."""
+        return self._shape
 
     @property
     def fps(self) -> float | None:

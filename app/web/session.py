@@ -198,12 +198,11 @@ class VideoSession:
         if device:
             self.frames = CameraSource(int(spec.source), self.clock,
                                        None if spec.right is None else int(spec.right))
-            first = self.frames._newest.image  # the camera's first frame, for its size
+            height, width = self.frames.shape
         else:
             self.frames = VideoFileSource(spec.source, self.clock, right=spec.right,
                                           loop=spec.loop)
-            first = next(iter(VideoSource(Path(spec.source))))
-        height, width = first.shape[:2]
+            height, width = next(iter(VideoSource(Path(spec.source)))).shape[:2]
         self.calibration = _calibration(spec.calibration, width, height)
         depth = None
         if spec.right is not None and self.calibration.baseline_mm:

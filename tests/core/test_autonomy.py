@@ -15,7 +15,7 @@ from tests.mocks.world import (
     growing_stream,
 )
 
-FRAMES = growing_stream(frames=150)
+FRAMES, _ = growing_stream(frames=150, front_px_per_frame=6)
 
 
 def make_loop(hook=auto_approve, mode="paper", realtime=False, stall_at=None, depth_mm=100.0,

@@ -5,31 +5,7 @@ import pytest
 import core
 from core import FrameResult, Pipeline, PipelineConfig, iou
 from core.flow import FLOW_BACKENDS
-
-H, W = 240, 320
-BAND = slice(100, 160)  # rows of a horizontal stream
-
-
-def texture(shape, seed, sigma=2.0):
-    noise = np.random.default_rng(seed).uniform(0, 255, shape).astype(np.float32)
-    return cv2.GaussianBlur(noise, (0, 0), sigma)
-
-
-def growing_stream(frames=30, speed_px=4, front_px_per_frame=10):
-    """A static textured background with a band of texture flowing rightwards whose front
-    advances from the left edge: (frames, masks)."""
-    background = texture((H, W), 0)
-    flowing = texture((H, W + speed_px * frames), 1)
-    out, masks = [], []
-    for t in range(frames):
-        mask = np.zeros((H, W), bool)
-        mask[BAND, : min(W, 20 + front_px_per_frame * t)] = True
-        shifted = flowing[:, speed_px * (frames - t): speed_px * (frames - t) + W]
-        image = np.where(mask, 0.6 * shifted, background)
-        out.append(cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_GRAY2BGR))
-        masks.append(mask)
-    return out, masks
-
+from tests.mocks.world import BAND, H, W, growing_stream, texture
 
 # The learned backend (core.flow_cnn) bleeds the band's motion into the still background
 # at this small working size (80x60: its coarsest level is 10x8 cells): precision 0.26.

@@ -17,19 +17,20 @@ def texture(shape, seed, sigma=2.0):
     return cv2.GaussianBlur(noise, (0, 0), sigma)
 
 
-def growing_stream(frames=60, speed_px=4, front_px_per_frame=6):
+def growing_stream(frames=30, speed_px=4, front_px_per_frame=10):
     """A still textured background with a band of texture flowing rightwards whose front
-    advances from the left edge: BGR frames."""
+    advances from the left edge: (BGR frames, the band's masks)."""
     background = texture((H, W), 0)
     flowing = texture((H, W + speed_px * frames), 1)
-    out = []
+    out, masks = [], []
     for t in range(frames):
         mask = np.zeros((H, W), bool)
         mask[BAND, : min(W, 20 + front_px_per_frame * t)] = True
         shifted = flowing[:, speed_px * (frames - t): speed_px * (frames - t) + W]
         image = np.where(mask, 0.6 * shifted, background)
         out.append(cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_GRAY2BGR))
-    return out
+        masks.append(mask)
+    return out, masks
 
 
 class ManualClock(Clock):
