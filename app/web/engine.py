@@ -23,7 +23,7 @@ __all__ = ["EngineClient", "EngineError"]
 log = logging.getLogger("clearfield.engine")
 
 # The Supervisor's methods the server may call, and nothing else.
-COMMANDS = ("start_trial", "approve", "veto", "abort", "state", "proposal",
+COMMANDS = ("start_trial", "approve", "veto", "state", "proposal",
             "current_proposal", "trial_status", "trials", "events", "tick_log_start",
             "tick_log_stop")
 
@@ -42,7 +42,20 @@ class _PipeHub:
         self.out.send(("frame", packet))
 
 
-def _engine_main(settings: Settings, commands, out) -> None:  # pragma: no cover - subprocess
+def _serve_aborts(supervisor, aborts) -> None:  # pragma: no cover - subprocess
+    """Aborts on a pipe and a thread of their own: never queued behind another command."""
+    while True:
+        try:
+            actor = aborts.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            aborts.send(("ok", supervisor.abort(actor)))
+        except Exception as error:  # noqa: BLE001 - handed back to the caller
+            aborts.send(("error", error, traceback.format_exc()))
+
+
+def _engine_main(settings: Settings, commands, out, aborts) -> None:  # pragma: no cover
     import signal
 
     # Ctrl-C reaches the whole process group: the server stops the engine in order, so the
@@ -71,6 +84,8 @@ def _engine_main(settings: Settings, commands, out) -> None:  # pragma: no cover
 
     supervisor.listeners.append(on_state)
     supervisor.start()
+    threading.Thread(target=_serve_aborts, args=(supervisor, aborts), daemon=True,
+                     name="clearfield-aborts").start()
     locked.send(("ready", viser_server.get_port() if viser_server else None))
     try:
         while True:
@@ -111,15 +126,19 @@ class EngineClient:
         self._ready = threading.Event()
         self._process = None
         self._commands = None
+        self._aborts = None
+        self._abort_lock = threading.Lock()
 
     def start(self) -> None:
         if self._process is not None:
             return
         ctx = multiprocessing.get_context("spawn")
         self._commands, child_commands = ctx.Pipe()
+        self._aborts, child_aborts = ctx.Pipe()
         out_read, out_write = ctx.Pipe(duplex=False)
         self._process = ctx.Process(target=_engine_main, name="clearfield-engine",
-                                    args=(self.settings, child_commands, out_write),
+                                    args=(self.settings, child_commands, out_write,
+                                          child_aborts),
                                     daemon=True)
         self._process.start()
         out_write.close()
@@ -173,6 +192,20 @@ class EngineClient:
                 raise EngineError(f"the engine process went away: {error}") from error
         if reply[0] == "error":
             log.debug("engine: %s", reply[2])
+            raise reply[1]
+        return reply[1]
+
+    def abort(self, actor: str) -> dict:
+        """Abort on its own pipe: it never waits behind another command."""
+        with self._abort_lock:
+            if self._process is None or not self._process.is_alive():
+                raise EngineError("the engine process is not running")
+            try:
+                self._aborts.send(actor)
+                reply = self._aborts.recv()
+            except (BrokenPipeError, EOFError, OSError) as error:
+                raise EngineError(f"the engine process went away: {error}") from error
+        if reply[0] == "error":
             raise reply[1]
         return reply[1]
 

@@ -11,8 +11,10 @@ Every decision is written to the store before it takes effect.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
+import sqlite3
 import threading
 import time
 import traceback
@@ -21,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from app.web.frames import FrameHub, encode_packet
+from app.web.recorder import Recorder, StoreUnavailable
 from app.web.session import (
     TRIAL_SCENES,
     SourceSpec,
@@ -38,6 +41,7 @@ from app.web.workflow import (
     ProposalRecord,
     ProposalStatus,
     Workflow,
+    WorkflowError,
 )
 from core.autonomy import Decision, LoopEvent, Proposal
 
@@ -48,6 +52,8 @@ log = logging.getLogger("clearfield.supervisor")
 STATE_PERIOD_S = 0.1  # the live state's refresh period (loop seconds)
 MAX_BEHIND_S = 0.25  # real time: a loop this far behind the wall clock lets the debt go
 # The loop's own events that go into the records (after the loop has acted on them).
+READ_WAIT_S = 0.5  # a read waits this long at most for the records queued before it
+STORE_TIMEOUT_S = 5.0  # how long a decision that must be recorded first waits for the store
 RECORDED_LOOP_EVENTS = ("fault", "declined", "skipped", "valve", "reference", "stop")
 
 PHASE_TEXT = {
@@ -110,6 +116,13 @@ class Supervisor:
         self._state: tuple[int, dict, str] | None = None
         self._state_sim_s = 0.0
         self._dirty = False
+        self.recorder = Recorder(on_change=self._records_changed)
+
+    def _records_changed(self) -> None:
+        self._dirty = True
+        if self._live is None or self._live.status != "running":
+            with self._lock:
+                self._refresh_state()
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -128,6 +141,7 @@ class Supervisor:
             if self._live is not None:
                 self._end_trial(self._live, "aborted", "the server stopped")
                 self._live = None
+        self.recorder.close()
 
     def start_trial(self, request: TrialRequest) -> str:
         """Start a trial (a session on the supervised source), replacing the running one."""
@@ -151,7 +165,7 @@ class Supervisor:
         with self._lock:
             if self._live is not None:
                 self._end_trial(self._live, "aborted", f"replaced by trial {trial_id}")
-            self.store.add_trial(trial_id, config)
+            self.recorder.put(functools.partial(self.store.add_trial, trial_id, config))
             self._write(live, [Event("trial_started", 0.0, detail=config)])
             live.wall_start, live.sim_start = time.perf_counter(), session.time_s
             self.slipped_s = 0.0
@@ -164,6 +178,14 @@ class Supervisor:
 
     # -- the surgeon's decisions (any thread) ---------------------------------------------
     def approve(self, proposal_id: str, actor: str) -> tuple[ProposalRecord, bool]:
+        """Approve the open proposal: recorded first, then it acts (the arm moves at the
+        loop's next tick). The record is written outside the loop's lock, so a slow store
+        delays this approval, never an abort.
+
+        Raises:
+            NotFound, Conflict: the proposal is unknown, or cannot be approved (says why).
+            StoreUnavailable: the approval could not be recorded: nothing moves.
+        """
         with self._lock:
             live = self._require_live(proposal_id)
             now = live.session.time_s
@@ -173,51 +195,76 @@ class Supervisor:
             if live.session.loop.arm is None:
                 raise Conflict(f"no arm is connected: ClearField advises on "
                                f"{live.session.describe()['source']}, and nothing can move")
-            # Written first: the arm moves only at the trial's next tick, after this.
-            self._write(live, [Event("approve", now, proposal_id, actor)], status="executing")
-            changed, _ = live.workflow.approve(proposal_id, now, actor)
+        self._write(live, [Event("approve", now, proposal_id, actor)], status="executing",
+                    now=True)
+        with self._lock:
+            try:
+                if self._live is not live:
+                    raise Conflict(f"proposal {proposal_id} belongs to a trial that has ended")
+                record = live.workflow.check(proposal_id, live.session.time_s)
+                changed, _ = live.workflow.approve(proposal_id, live.session.time_s, actor)
+            except WorkflowError as error:  # it closed while the record was being written
+                self._write(live, [Event("approval_void", live.session.time_s, proposal_id,
+                                         actor, {"reason": str(error)})])
+                raise
             self._refresh_state()
             return record, changed
 
     def veto(self, proposal_id: str, actor: str, reason: str | None) -> ProposalRecord:
+        """Veto the open proposal. A veto moves nothing: it acts, then it is recorded."""
         with self._lock:
             live = self._require_live(proposal_id)
             now = live.session.time_s
             record = live.workflow.check(proposal_id, now)
             if record.status is ProposalStatus.EXECUTING:
                 raise Conflict(f"proposal {proposal_id} is executing: abort to stop the arm")
+            live.workflow.veto(proposal_id, now, actor, reason)
             self._write(live, [Event("veto", now, proposal_id, actor,
                                      {"reason": reason or "vetoed"})], status="vetoed")
-            live.workflow.veto(proposal_id, now, actor, reason)
             self._refresh_state()
             return live.workflow.proposals[proposal_id]
 
     def abort(self, actor: str) -> dict:
-        """Hold the arm now if it is executing; otherwise nothing happens (and says so)."""
+        """Hold the arm now if it is executing; otherwise nothing happens (and says so).
+
+        The arm holds first; the record follows through the recorder, so neither a locked
+        store nor a slow one delays the hold.
+        """
         asked = time.perf_counter()
         with self._lock:
             live = self._live
             if live is None or live.workflow.phase is not Phase.EXECUTING:
                 return {"aborted": False, "detail": "nothing is executing"}
+            waited_ms = 1000.0 * (time.perf_counter() - asked)
+            live.session.loop.abort(f"aborted by {actor}")  # the arm holds: first
+            held_ms = 1000.0 * (time.perf_counter() - asked)
             now = live.session.time_s
             record = live.workflow.current
-            waited_ms = 1000.0 * (time.perf_counter() - asked)
-            self._write(live, [Event("abort", now, record.id if record else None, actor,
-                                     {"lock_wait_ms": waited_ms})], status="aborted")
             live.workflow.abort(now, actor)
-            live.session.loop.abort(f"aborted by {actor}")  # holds before the next tick
-            held_ms = 1000.0 * (time.perf_counter() - asked)
+            self._write(live, [Event("abort", now, record.id if record else None, actor,
+                                     {"lock_wait_ms": waited_ms, "hold_latency_ms": held_ms})],
+                        status="aborted")
             self._refresh_state()
             return {"aborted": True, "proposal_id": record.id if record else None,
                     "time_s": now, "hold_latency_ms": held_ms,
                     "arm": live.session.arm()}
 
     # -- reading --------------------------------------------------------------------------
+    def _caught_up(self) -> None:
+        """Reads of the store see the records queued before them (if the store takes them
+        within READ_WAIT_S; otherwise the read shows what is written, and `records` in the
+        state says what is waiting)."""
+        try:
+            self.recorder.flush(READ_WAIT_S)
+        except StoreUnavailable:
+            pass
+
     def proposal(self, proposal_id: str) -> dict | None:
         with self._lock:
             live = self._live
             if live is not None and proposal_id in live.workflow.proposals:
                 return _proposal_view(live.workflow.proposals[proposal_id], live.session.time_s)
+        self._caught_up()
         return self.store.proposal(proposal_id)
 
     def current_proposal(self) -> dict | None:
@@ -235,6 +282,7 @@ class Supervisor:
             live = self._live
             if live is not None and live.id == trial_id:
                 return self._trial_view(live)
+        self._caught_up()
         row = self.store.trial(trial_id)
         return None if row is None else _stored_trial_view(row)
 
@@ -250,9 +298,11 @@ class Supervisor:
 
     def events(self, after: int = 0, limit: int = 500) -> list[dict]:
         """The audit log, newest last."""
+        self._caught_up()
         return self.store.events(after=after, limit=limit)
 
     def trials(self) -> list[dict]:
+        self._caught_up()
         rows = [_stored_trial_view(r) for r in self.store.trials()]
         with self._lock:
             live = self._live
@@ -290,7 +340,8 @@ class Supervisor:
         if live is None:
             return {"phase": None, "phase_text": "No trial", "trial": None,
                     "session": None, "last_event": self.last_event_seq, "proposal": None,
-                    "arm": None, "fault": None, "figures": None}
+                    "arm": None, "fault": None, "records": self.recorder.status(),
+                    "figures": None}
         session, wf = live.session, live.workflow
         now = session.time_s
         current = wf.current.summary(now) if wf.current is not None else None
@@ -308,6 +359,7 @@ class Supervisor:
             "proposal": current,
             "arm": live.arm if live.status != "running" else session.arm(),
             "fault": session.loop.fault,
+            "records": self.recorder.status(),
             "figures": {**session.figures(),
                         "slipped_s": self.slipped_s},  # real time: how far the loop fell behind
         }
@@ -340,8 +392,7 @@ class Supervisor:
                 try:
                     self._tick(live)
                 except Exception as error:  # a failed trial must not take the server down
-                    log.error("trial %s failed:\n%s", live.id, traceback.format_exc())
-                    self._end_trial(live, "failed", f"{type(error).__name__}: {error}")
+                    self._fail(live, error)
                     continue
                 frame = self._capture_packet(live)
                 if self._dirty or live.session.time_s - self._state_sim_s >= STATE_PERIOD_S:
@@ -379,10 +430,34 @@ class Supervisor:
             aborted = session.loop.metrics.aborted
             self._end_trial(live, "aborted" if aborted else "done", None)
 
+    def _fail(self, live: _Live, error: Exception) -> None:
+        """An exception left the tick: hold the arm first, then end the trial with why."""
+        try:
+            live.session.loop.stop(f"the loop failed: {type(error).__name__}: {error}")
+        except Exception:  # noqa: BLE001 - holding is all that is left to try
+            log.error("holding after a failure failed too:\n%s", traceback.format_exc())
+        log.error("trial %s failed:\n%s", live.id, traceback.format_exc())
+        try:
+            self._end_trial(live, "failed", f"{type(error).__name__}: {error}")
+        except Exception:  # noqa: BLE001 - the loop stays able to run the next trial
+            live.status, live.error = "failed", f"{type(error).__name__}: {error}"
+            log.error("ending trial %s failed:\n%s", live.id, traceback.format_exc())
+
     def _offer(self, live: _Live, proposal: Proposal) -> Decision:
         """The loop's execution hook (called inside its tick, so under the lock)."""
         decision, events = live.workflow.offer(proposal, live.session.time_s)
-        self._write(live, events)  # the auto-approval too, before the arm moves
+        approves = [e for e in events if e.kind == "approve"]
+        try:  # the auto-approval is recorded before the arm moves
+            if approves and self.recorder.error is not None:
+                raise StoreUnavailable(f"the records cannot be written: {self.recorder.error}")
+            self._write(live, events, now=bool(approves))
+        except StoreUnavailable as error:
+            log.error("an automatic approval could not be recorded (%s): nothing moves", error)
+            events = [e for e in events if e.kind != "approve"]
+            events += live.workflow.void_approval(approves[0].proposal_id, live.session.time_s,
+                                                  f"the approval could not be recorded: {error}")
+            self._write(live, events)
+            return Decision.VETO
         return decision
 
     def _loop_event(self, live: _Live, event: LoopEvent) -> None:
@@ -423,29 +498,52 @@ class Supervisor:
             session.loop.stop(error or status)  # the arm holds, the valve closes
         reason = error or session.end_reason() or status
         self._write(live, live.workflow.finish(session.time_s, reason))
-        self.store.end_trial(live.id, status, self._metrics(live), error)
+        self.recorder.put(functools.partial(self.store.end_trial, live.id, status,
+                                            self._metrics(live), error))
         live.arm = session.arm()  # the last reading: the world closes now
         session.close()
         if self._live is live:
             self._refresh_state()
 
     # -- records --------------------------------------------------------------------------
-    def _write(self, live: _Live, events: list[Event], status: str | None = None) -> None:
+    def _write(self, live: _Live, events: list[Event], status: str | None = None,
+               now: bool = False) -> None:
+        """Record events: queued behind the recorder (default), or, with `now`, written
+        before this returns, after everything queued before them (StoreUnavailable if the
+        store refuses)."""
+        writes = []
         for event in events:
             if event.kind == "proposal":
                 record = live.workflow.proposals[event.proposal_id]
-                self.store.put_proposal(live.id, record.summary(event.time_s),
-                                        record.path_px_list, record.path_world_mm_list)
-            seq = self.store.add_event(live.id, event.kind, event.time_s, event.proposal_id,
-                                       event.actor, event.detail)
-            self.last_event_seq = seq
+                summary = record.summary(event.time_s)
+                writes.append(functools.partial(
+                    self.store.put_proposal, live.id, summary, record.path_px_list,
+                    record.path_world_mm_list))
+            writes.append(functools.partial(self._add_event, live.id, event))
             if event.proposal_id is not None and event.kind != "proposal":
                 record = live.workflow.proposals.get(event.proposal_id)
                 new_status = status or (str(record.status) if record else None)
                 if new_status:
-                    self.store.set_proposal_status(event.proposal_id, new_status,
-                                                   event.detail.get("reason"))
-            self._dirty = True
+                    writes.append(functools.partial(
+                        self.store.set_proposal_status, event.proposal_id, new_status,
+                        event.detail.get("reason")))
+        self._dirty = True
+        if not now:
+            for write in writes:
+                self.recorder.put(write)
+            return
+        self.recorder.flush(STORE_TIMEOUT_S)
+        try:
+            for write in writes:
+                write()
+        except sqlite3.Error as error:
+            raise StoreUnavailable(f"the records cannot be written: {error}") from error
+
+    def _add_event(self, trial_id: str, event: Event) -> None:
+        self.last_event_seq = self.store.add_event(trial_id, event.kind, event.time_s,
+                                                   event.proposal_id, event.actor,
+                                                   event.detail)
+        self._dirty = True
 
     def _require_live(self, proposal_id: str) -> _Live:
         live = self._live

@@ -237,6 +237,16 @@ class Workflow:
         self.cooldown_until_s = now_s + self.cooldown_s
         return events
 
+    def void_approval(self, proposal_id: str, now_s: float, reason: str) -> list[Event]:
+        """Take back an approval that could not be recorded (so it must not act)."""
+        record = self.proposals[proposal_id]
+        if record.status is not ProposalStatus.EXECUTING:
+            return []
+        self.phase = Phase.PROPOSED  # _close sends PROPOSED back to DETECTING
+        events = self._close(record, ProposalStatus.DECLINED, now_s, reason, kind="declined")
+        self.cooldown_until_s = now_s + self.cooldown_s
+        return events
+
     def abort(self, now_s: float, actor: str) -> tuple[bool, list[Event]]:
         """Stop the arm: takes effect only while EXECUTING (otherwise a harmless no-op)."""
         if self.phase is not Phase.EXECUTING or self.current is None:

@@ -8,6 +8,7 @@ from fastapi import APIRouter, HTTPException, Request, Response, status
 
 from app.web.api.deps import COOKIE, Actor, Reader, SupervisorDep, Writer, get_settings
 from app.web.api.schemas import AbortResult, Decided, Health, TrialCreate, TrialCreated, VetoBody
+from app.web.recorder import StoreUnavailable
 from app.web.session import TrialRequest, TrialRequestError
 from app.web.workflow import Conflict, NotFound
 
@@ -18,9 +19,13 @@ router = APIRouter(prefix="/api")
 
 @contextmanager
 def _refusals():
-    """The workflow's refusals as HTTP: unknown ids 404, a closed proposal 409."""
+    """The workflow's refusals as HTTP: unknown ids 404, a closed proposal 409, a decision
+    that could not be recorded (so did not act) 503."""
     try:
         yield
+    except StoreUnavailable as error:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
+                            f"{error}; nothing was approved and nothing moves") from None
     except NotFound as error:
         raise HTTPException(status.HTTP_404_NOT_FOUND, str(error)) from None
     except Conflict as error:

@@ -1,0 +1,148 @@
+"""Faults below the web: a store that another process has locked, a failing store as an
+execution ends. The arm must stop whatever the records do (issue 12, findings 1 and 3)."""
+
+from __future__ import annotations
+
+import sqlite3
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.app.conftest import AUTH, wait_for
+
+
+def tip(api: httpx.Client) -> np.ndarray:
+    return np.array(api.get("/api/state").json()["arm"]["tip_world_mm"])
+
+
+def executing(api: httpx.Client) -> str:
+    """Start a real-time paper-mode trial, approve its first proposal, wait for motion."""
+    assert api.post("/api/trials", json={"injection": "top-left", "seed": 1, "mode": "paper",
+                                         "realtime": True}).status_code == 201
+
+    def current():
+        r = api.get("/api/proposals/current")
+        return r.json() if r.status_code == 200 and r.json() else None
+
+    pid = wait_for(current, 60, "a proposal")["id"]
+    assert api.post(f"/api/proposals/{pid}/approve").status_code == 200
+    wait_for(lambda: api.get("/api/state").json()["phase"] == "EXECUTING", 10, "EXECUTING")
+    start = tip(api)
+    wait_for(lambda: np.linalg.norm(tip(api) - start) > 0.5, 10, "the arm to move")
+    return pid
+
+
+class Locked:
+    """Another process holds the database's write lock (BEGIN EXCLUSIVE)."""
+
+    def __init__(self, path: str) -> None:
+        self.db = sqlite3.connect(path, isolation_level=None, timeout=0.1)
+
+    def __enter__(self) -> Locked:
+        self.db.execute("BEGIN EXCLUSIVE")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.db.execute("ROLLBACK")
+        self.db.close()
+
+
+@pytest.mark.slow
+def test_abort_holds_at_once_with_the_store_locked_and_is_recorded_after(live_server):
+    api = httpx.Client(base_url=live_server.url, headers=AUTH, timeout=10)
+    pid = executing(api)
+    with Locked(live_server.settings.db_path):
+        asked = time.perf_counter()
+        answer = api.post("/api/abort")
+        round_trip_ms = 1000 * (time.perf_counter() - asked)
+        assert answer.status_code == 200, answer.text
+        result = answer.json()
+        assert result["aborted"] is True and result["proposal_id"] == pid
+        assert round_trip_ms < 100.0 and result["hold_latency_ms"] < 100.0
+        held = tip(api)
+        time.sleep(0.5)  # a real-time trial: time passes, the tip must not
+        assert np.allclose(tip(api), held, atol=0.05)
+        # The record waits, and the state says so.
+        records = wait_for(lambda: (r := api.get("/api/state").json()["records"])["error"]
+                           and r, 5, "the recorder to report the locked store")
+        assert records["backlog"] >= 1 and "locked" in records["error"]
+        # An approval needs its record first: with the store locked, nothing is approved.
+        assert api.post(f"/api/proposals/{pid}/approve").status_code == 409  # aborted
+    # The store takes writes again: the abort is in the records, in order.
+    wait_for(lambda: api.get("/api/state").json()["records"]["backlog"] == 0, 10,
+             "the records to catch up")
+    assert api.get("/api/state").json()["records"]["error"] is None
+    events = [(e["kind"], e["proposal_id"]) for e in api.get("/api/events").json()]
+    assert events.index(("approve", pid)) < events.index(("abort", pid))
+    assert api.get(f"/api/proposals/{pid}").json()["status"] == "aborted"
+
+
+@pytest.mark.slow
+def test_an_approval_that_cannot_be_recorded_does_not_act(live_server):
+    api = httpx.Client(base_url=live_server.url, headers=AUTH, timeout=30)
+    assert api.post("/api/trials", json={"injection": "bottom-left", "seed": 2,
+                                         "mode": "paper", "realtime": True}).status_code == 201
+
+    def current():
+        r = api.get("/api/proposals/current")
+        return r.json() if r.status_code == 200 and r.json() else None
+
+    pid = wait_for(current, 60, "a proposal")["id"]
+    start = tip(api)
+    with Locked(live_server.settings.db_path):
+        refused = api.post(f"/api/proposals/{pid}/approve")
+        assert refused.status_code == 503, refused.text
+        assert "nothing moves" in refused.json()["detail"]
+        time.sleep(0.3)
+        state = api.get("/api/state").json()
+        assert state["phase"] != "EXECUTING" and np.allclose(tip(api), start, atol=0.05)
+
+
+@pytest.mark.slow
+def test_the_loop_survives_a_store_that_fails_as_an_execution_ends(tmp_path):
+    """Headless, in-process: the store is locked while an execution ends and the trial
+    goes on; the loop keeps ticking, the next trial runs, and the records catch up."""
+    from app.web.frames import FrameHub
+    from app.web.session import TrialRequest
+    from app.web.store import Store
+    from app.web.supervisor import Supervisor
+
+    path = str(tmp_path / "records.db")
+    supervisor = Supervisor(Store(path), FrameHub(), expiry_s=60.0, cooldown_s=0.2)
+    supervisor.start()
+    try:
+        first = supervisor.start_trial(TrialRequest(mode="closed-loop", auto_approve=True,
+                                                    realtime=False, seed=3))
+        wait_for(lambda: supervisor.state()["phase"] == "EXECUTING", 60, "an execution")
+        with Locked(path):
+            started = supervisor.state()["figures"]
+            # The execution ends, its record waits; the loop goes on proposing, but an
+            # automatic approval that cannot be recorded does not act.
+            wait_for(lambda: "locked" in (supervisor.recorder.error or ""), 30,
+                     "the recorder to meet the lock")
+            wait_for(lambda: supervisor.state()["figures"]["time_s"]
+                     > started["time_s"] + 5.0, 60, "the loop to go on")
+            assert supervisor._thread.is_alive()
+            assert supervisor.state()["phase"] != "EXECUTING"
+            assert supervisor.state()["figures"]["executions"] == started["executions"] == 1
+        second = supervisor.start_trial(TrialRequest(mode="paper", realtime=False, seed=4))
+        wait_for(lambda: supervisor.state()["figures"]["time_s"] > 1.0, 30, "the next trial")
+        assert supervisor.state()["trial"]["id"] == second
+        wait_for(lambda: supervisor.recorder.backlog == 0, 10, "the records to catch up")
+    finally:
+        supervisor.stop()
+    store = Store(path)
+    events = store.events(limit=5000)
+    kinds = [e["kind"] for e in events]
+    assert kinds.count("trial_started") == 2 and "executed" in kinds
+    # Every approval that acted is recorded: each is an execution or a path the arm could
+    # not start (declined); the voided ones were never approvals.
+    mine = [e for e in events if e["trial_id"] == first]
+    approvals = sum(e["kind"] == "approve" for e in mine)
+    unstarted = sum(e["kind"] == "declined" and "out of the arm's reach" in e["detail"]["reason"]
+                    for e in mine)
+    assert approvals == store.trial(first)["metrics"]["executions"] + unstarted
+    assert any(e["kind"] == "declined" and "could not be recorded" in e["detail"]["reason"]
+               for e in events)
