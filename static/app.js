@@ -175,6 +175,11 @@ function showState(state) {
     $("proposal-id").textContent = p.id;
   }
   const f = state.figures, arm = state.arm, trial = state.trial, session = state.session;
+  const records = state.records;
+  $("records").hidden = !(records && records.error);
+  if (records && records.error) {
+    $("records").textContent = `Records not written (${records.backlog} waiting): ${records.error}`;
+  }
   if (session) {
     $("session").textContent = `${session.source} · arm: ${session.arm}`;
     $("session").dataset.advisory = String(session.advisory);

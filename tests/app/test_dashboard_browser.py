@@ -172,3 +172,19 @@ def test_the_dashboard_advises_on_a_users_video(video_server, browser):
     OUT.mkdir(exist_ok=True)
     page.screenshot(path=str(OUT / "dashboard-video.png"), full_page=True)
     assert errors == []
+
+
+@pytest.mark.slow
+def test_the_dashboard_says_when_the_records_cannot_be_written(live_server, browser):
+    from tests.app.test_faults import Locked
+
+    api = httpx.Client(base_url=live_server.url, headers=AUTH, timeout=10)
+    page = browser.new_page(viewport={"width": 1200, "height": 900})
+    page.goto(f"{live_server.url}/#token={TOKEN}")
+    page.wait_for_function("document.getElementById('link').textContent === 'live'",
+                           timeout=30_000)
+    with Locked(live_server.settings.db_path):
+        api.post("/api/trials", json={"mode": "paper", "realtime": True})
+        page.wait_for_selector("#records:not([hidden])", timeout=15_000)
+        assert "locked" in page.text_content("#records")
+    page.wait_for_selector("#records[hidden]", state="attached", timeout=15_000)
