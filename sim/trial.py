@@ -236,8 +236,8 @@ class Trial:
         # The paper's trial detects no more once it has executed: no frames to take then.
         self.world.advance(TICK_S, expose=self.config.render_always
                            or self.phase is not Phase.HOLDING)
-        self._observe()
         self.loop.step()
+        self._observe()
         reason = self._end_reason()
         if reason:
             self._end(reason)

@@ -11,10 +11,9 @@ base frame is the dVRK's (m; origin at the RCM; z up, so gravity is -z there).
 
 from __future__ import annotations
 
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
-import pybullet
 
 from core.arm import Arm, ArmState
 from core.geometry import apply, invert, perturb
@@ -29,7 +28,9 @@ from core.ports import (
 )
 from sim.field import FieldFrame, SurgicalField
 from sim.fluid import Sink
-from sim.psm import SimPSM
+
+if TYPE_CHECKING:  # PyBullet loads (and prints its banner) only when a world is built
+    from sim.psm import SimPSM
 
 __all__ = ["DEPTH_SOURCES", "DepthName", "ExactDepth", "SimArm", "SimCamera", "SimValve",
            "SimWorld"]
@@ -170,6 +171,10 @@ class SimWorld:
         self.field = field
         self.rcm_world_mm = np.asarray(rcm_world_mm, float)
         self.suction_radius_mm, self.suction_rate_ml_s = suction_radius_mm, suction_rate_ml_s
+        import pybullet
+
+        from sim.psm import SimPSM
+
         self.clock = SteppingClock()
         self.client = pybullet.connect(pybullet.DIRECT)
         self.T_world_base_m = T_world_base_m(rcm_world_mm)
@@ -270,6 +275,8 @@ class SimWorld:
     def close(self) -> None:
         """Release the PyBullet client (the arm cannot be read afterwards)."""
         if self.client is not None:
+            import pybullet
+
             pybullet.disconnect(self.client)
             self.client = None
 

@@ -66,6 +66,11 @@ def _engine_main(settings: Settings, commands, out, aborts) -> None:  # pragma: 
     from app.web.supervisor import Supervisor
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    try:
+        store = Store(settings.db_path)
+    except Exception as error:  # noqa: BLE001 - said to the server at once, in one line
+        out.send(("failed", f"{type(error).__name__}: {error}"))
+        return
     view, viser_server = make_view(settings)
     out_lock = threading.Lock()
 
@@ -75,7 +80,7 @@ def _engine_main(settings: Settings, commands, out, aborts) -> None:  # pragma: 
                 out.send(message)
 
     locked = LockedOut()
-    supervisor = Supervisor(Store(settings.db_path), _PipeHub(locked), settings.expiry_s,
+    supervisor = Supervisor(store, _PipeHub(locked), settings.expiry_s,
                             settings.cooldown_s, view=view, spec=settings.spec)
 
     def on_state(version: int) -> None:  # called under the supervisor's lock
@@ -128,6 +133,7 @@ class EngineClient:
         self._commands = None
         self._aborts = None
         self._abort_lock = threading.Lock()
+        self._failure: str | None = None
 
     def start(self) -> None:
         if self._process is not None:
@@ -147,6 +153,10 @@ class EngineClient:
         self._reader.start()
         if not self._ready.wait(60):
             raise EngineError("the engine process did not start within 60 s")
+        if self._failure is not None:
+            self._process.join(timeout=5)
+            self._process = None
+            raise EngineError(f"the engine could not start: {self._failure}")
 
     def stop(self) -> None:
         if self._process is None:
@@ -179,6 +189,9 @@ class EngineClient:
                     listener(version)
             elif kind == "ready":
                 self.viser_port = message[1]
+                self._ready.set()
+            elif kind == "failed":
+                self._failure = message[1]
                 self._ready.set()
 
     def _call(self, name: str, *args, **kwargs):

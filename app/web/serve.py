@@ -67,6 +67,8 @@ def _cmd(args: argparse.Namespace) -> int:
     settings = Settings(host=args.host, port=args.port, viser_port=viser_port,
                         db_path=args.db, allowed_hosts=hosts, trial=trial, spec=spec,
                         start_trial=not args.no_trial)
+    from app.web.store import Store
+    Store(settings.db_path).close()  # a bad --db fails here, in one line, before anything runs
     return serve(settings)
 
 

@@ -8,12 +8,42 @@ trials of earlier runs are listed again.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import threading
 import time
 from pathlib import Path
 
-__all__ = ["Store"]
+__all__ = ["Store", "StoreError"]
+
+
+class StoreError(ValueError):
+    """The records cannot be kept in this file; the message names it and says why."""
+
+
+def _prepare(path: Path) -> None:
+    """A new file is created readable by its owner alone (its WAL and SHM files follow
+    its mode); the folder must exist."""
+    if path.is_dir():
+        raise StoreError(f"{path}: is a folder, not a database file")
+    if not path.parent.is_dir():
+        raise StoreError(f"{path}: the folder {path.parent} does not exist")
+    if not path.exists():
+        try:
+            os.close(os.open(path, os.O_CREAT | os.O_WRONLY | os.O_EXCL, 0o600))
+        except OSError as error:
+            raise StoreError(f"{path}: cannot be created ({error.strerror})") from None
+    elif not os.access(path, os.R_OK | os.W_OK):
+        raise StoreError(f"{path}: not readable and writable by this user")
+
+
+def _cause(error: sqlite3.Error) -> str:
+    text = str(error)
+    if "file is not a database" in text:
+        return "not an SQLite database (or a corrupt one)"
+    if "readonly" in text:
+        return "read-only: the records cannot be written there"
+    return text
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS trials (
@@ -59,19 +89,27 @@ class Store:
     def __init__(self, path: str | Path) -> None:
         self.path = str(path)
         if self.path != ":memory:":
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+            _prepare(Path(self.path))
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-        self._db.row_factory = sqlite3.Row
-        with self._lock:
-            if self.path != ":memory:":
-                self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")  # a decision is on disk when we act
-            self._db.executescript(_SCHEMA)
-            # A trial that was running when the server stopped did not finish.
-            self._db.execute("UPDATE trials SET status='failed', error='the server stopped "
-                             "during the trial', ended_at=? WHERE status='running'",
-                             (time.time(),))
+        try:
+            self._db = sqlite3.connect(self.path, check_same_thread=False,
+                                       isolation_level=None, timeout=5.0)
+            self._db.row_factory = sqlite3.Row
+            with self._lock:
+                if self.path != ":memory:":
+                    self._db.execute("PRAGMA journal_mode=WAL")
+                self._db.execute("PRAGMA synchronous=FULL")  # a decision is on disk when we act
+                self._db.executescript(_SCHEMA)
+                # A trial that was running when the server stopped did not finish, and an
+                # execution that was running then was interrupted.
+                now = time.time()
+                self._db.execute("UPDATE trials SET status='failed', error='the server stopped "
+                                 "during the trial', ended_at=? WHERE status='running'", (now,))
+                self._db.execute("UPDATE proposals SET status='interrupted', reason='the "
+                                 "server stopped during the execution' WHERE "
+                                 "status='executing'")
+        except sqlite3.Error as error:
+            raise StoreError(f"{self.path}: {_cause(error)}") from None
 
     def close(self) -> None:
         with self._lock:

@@ -70,13 +70,15 @@ def test_store_round_trip_and_restart(tmp_path):
     store.add_trial("b", {"scene": "cavity"})
     store.end_trial("b", "done", {"liquid_suctioned_pct": 99.0})
     store.close()
-    # A crash while trial "a" ran: on reopening it reads as failed, nothing else changes.
+    # A crash while trial "a" ran: on reopening it reads as failed, and its execution as
+    # interrupted (not executing forever); nothing else changes.
     store = Store(path)
     trials = {t["id"]: t for t in store.trials()}
     assert trials["a"]["status"] == "failed" and "stopped" in trials["a"]["error"]
     assert trials["b"]["status"] == "done" and trials["b"]["metrics"]["liquid_suctioned_pct"] == 99
     assert store.proposal("a.1")["path_px"] == [[1, 2], [3, 4]]
-    assert store.proposal("a.1")["status"] == "executing"
+    assert store.proposal("a.1")["status"] == "interrupted"
+    assert "stopped during the execution" in store.proposal("a.1")["reason"]
     events = store.events()
     assert [e["kind"] for e in events] == ["proposal", "approve"]
     assert events[1]["actor"] == "surgeon@127.0.0.1" and events[0]["detail"] == {"k": 1}
