@@ -49,7 +49,7 @@ def main() -> None:
                 api.post("/api/trials", json={"scene": "cavity", "injection": "top-left",
                                               "seed": 1, "mode": "paper", "realtime": True})
                 browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=ARGS)
-                page = browser.new_page(viewport={"width": 1400, "height": 1060})
+                page = browser.new_page(viewport={"width": 1400, "height": 1060}, bypass_csp=True)
                 page.goto(f"{server.url}/#token={token}")
                 page.wait_for_selector("#approve:not([disabled])", timeout=60_000)
                 time.sleep(2.0)  # the 3D view draws the proposed path

@@ -8,7 +8,6 @@ from pathlib import Path
 
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.middleware.trustedhost import TrustedHostMiddleware
@@ -16,6 +15,7 @@ from starlette.middleware.trustedhost import TrustedHostMiddleware
 from app.web.api import live, routes
 from app.web.api.deps import Reader
 from app.web.frames import FrameHub
+from app.web.guard import Guard
 from app.web.settings import Settings
 from app.web.store import Store
 from app.web.supervisor import TRIAL_SCENES, Supervisor
@@ -58,13 +58,15 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
     app.state.settings, app.state.supervisor, app.state.hub = settings, supervisor, hub
     app.state.viser_url = viser_url
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.hosts)
+    app.add_middleware(Guard, token=settings.token)  # outermost: before any body is read
 
     @app.exception_handler(RequestValidationError)
     async def unreadable(request: Request, error: RequestValidationError) -> JSONResponse:
+        errors = _plain(error.errors())
         problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'][1:]) or 'body'}: {e['msg']}"
-                             for e in error.errors())
+                             for e in errors)
         return JSONResponse(status_code=422, content={"detail": f"invalid request: {problems}",
-                                                      "errors": _plain(error.errors())})
+                                                      "errors": errors})
 
     app.include_router(routes.router)
     app.include_router(live.router)
@@ -87,8 +89,14 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
         return app.openapi()
 
     @app.get("/docs", dependencies=[Reader], include_in_schema=False)
-    def docs():
-        return get_swagger_ui_html(openapi_url="/openapi.json", title="ClearField API")
+    def docs() -> FileResponse:
+        """Swagger UI from this server's own copy (swagger-ui-bundle), no CDN."""
+        return FileResponse(STATIC_DIR / "docs.html", headers={"Cache-Control": "no-store"})
+
+    import swagger_ui_bundle
+
+    app.mount("/docs-assets", StaticFiles(directory=swagger_ui_bundle.swagger_ui_path),
+              name="docs-assets")
 
     @app.get("/", include_in_schema=False)
     def dashboard() -> FileResponse:
@@ -105,5 +113,11 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
     return app
 
 
-def _plain(errors: list) -> list:
-    return [{k: v for k, v in e.items() if k in ("loc", "msg", "type")} for e in errors]
+def _plain(errors: list, most: int = 10, chars: int = 80) -> list:
+    """Validation errors without the input they were about (never echoed back), at most
+    `most` of them, each part cut to `chars` characters."""
+    def cut(value) -> str | int:
+        return value if isinstance(value, int) else str(value)[:chars]
+
+    return [{"loc": [cut(p) for p in e["loc"]][:6], "msg": str(e["msg"])[:chars * 2],
+             "type": str(e["type"])[:chars]} for e in errors[:most]]

@@ -48,6 +48,8 @@ def add_parser(commands) -> None:
     p.add_argument("--db", default="clearfield.db", help="the SQLite records")
     p.add_argument("--headless", action="store_true",
                    help="no real-time pacing: the simulation runs as fast as it can")
+    p.add_argument("--allow-auto-approve", action="store_true",
+                   help="let a trial ask for auto_approve (simulated arm only; off by default)")
     p.add_argument("--no-trial", action="store_true", help="start without a trial "
                    "(POST /api/trials starts one)")
     p.set_defaults(func=_cmd)
@@ -66,7 +68,8 @@ def _cmd(args: argparse.Namespace) -> int:
         trial.validate()
     settings = Settings(host=args.host, port=args.port, viser_port=viser_port,
                         db_path=args.db, allowed_hosts=hosts, trial=trial, spec=spec,
-                        start_trial=not args.no_trial)
+                        start_trial=not args.no_trial,
+                        allow_auto_approve=args.allow_auto_approve)
     from app.web.store import Store
     Store(settings.db_path).close()  # a bad --db fails here, in one line, before anything runs
     return serve(settings)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import math
 import os
 import secrets
 from dataclasses import dataclass, field
@@ -13,6 +14,21 @@ from app.web.session import SourceSpec, TrialRequest
 __all__ = ["Settings"]
 
 TOKEN_ENV = "CLEARFIELD_TOKEN"
+MIN_TOKEN_BITS = 128
+
+
+def token_bits(token: str) -> float:
+    """An upper estimate of a token's entropy: its length times log2 of the alphabet its
+    character classes span (lower, upper, digits, others); a token of few distinct
+    characters counts only those."""
+    classes = ((str.islower, 26), (str.isupper, 26), (str.isdigit, 10))
+    alphabet = sum(size for test, size in classes if any(test(c) for c in token))
+    if any(not (c.islower() or c.isupper() or c.isdigit()) for c in token):
+        alphabet += 32
+    distinct = len(set(token))
+    if alphabet < 2 or distinct < 2:
+        return 0.0
+    return len(token) * math.log2(min(alphabet, max(distinct, 2) ** 2))
 
 
 @dataclass(frozen=True)
@@ -32,6 +48,8 @@ class Settings:
         spec: what is supervised (app.web.session.SourceSpec): the simulated cavity by
             default, or a video or camera with no arm.
         start_trial: start `trial` when the server starts.
+        allow_auto_approve: whether a trial may ask for auto_approve at all (and then only
+            on the simulated arm); off unless the server was started to allow it.
     """
 
     host: str = "127.0.0.1"
@@ -46,11 +64,15 @@ class Settings:
     trial: TrialRequest = TrialRequest()
     spec: SourceSpec = SourceSpec()
     start_trial: bool = True
+    allow_auto_approve: bool = False  # `clearfield serve --allow-auto-approve`: sim arm only
 
     def __post_init__(self) -> None:
-        if len(self.token) < 16:
-            raise ValueError(f"the access token must have at least 16 characters "
-                             f"(${TOKEN_ENV} has {len(self.token)})")
+        bits = token_bits(self.token)
+        if bits < MIN_TOKEN_BITS:
+            raise ValueError(f"the access token is too easy to guess (about {bits:.0f} bits; "
+                             f"at least {MIN_TOKEN_BITS} are needed): set ${TOKEN_ENV} to a "
+                             f"random one, e.g. python -c 'import secrets; "
+                             f"print(secrets.token_urlsafe(24))', or leave it unset")
 
     @property
     def hosts(self) -> list[str]:

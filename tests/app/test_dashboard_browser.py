@@ -38,6 +38,13 @@ def browser():
         browser.close()
 
 
+def probe_page(browser, **options):
+    """A page for the tests' own probes: Playwright's wait_for_function evaluates strings,
+    which the dashboard's Content-Security-Policy forbids, so these pages bypass it;
+    `test_the_dashboard_runs_under_its_own_security_policy` runs without the bypass."""
+    return browser.new_page(bypass_csp=True, **options)
+
+
 def tip(api: httpx.Client) -> np.ndarray:
     return np.array(api.get("/api/state").json()["arm"]["tip_world_mm"])
 
@@ -49,7 +56,7 @@ def test_surgeon_approves_then_aborts(live_server, browser):
     created = api.post("/api/trials", json={"scene": "cavity", "injection": "top-left",
                                             "seed": 1, "mode": "paper", "realtime": True})
     assert created.status_code == 201
-    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    page = probe_page(browser, viewport={"width": 1400, "height": 1000})
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(f"{live_server.url}/#token={TOKEN}")
@@ -100,7 +107,7 @@ def test_keyboard_shortcuts(live_server, browser):
     api = httpx.Client(base_url=live_server.url, headers=AUTH, timeout=10)
     api.post("/api/trials", json={"scene": "cavity", "injection": "bottom-right", "seed": 2,
                                   "mode": "paper", "realtime": True})
-    page = browser.new_page(viewport={"width": 1200, "height": 900})
+    page = probe_page(browser, viewport={"width": 1200, "height": 900})
     page.goto(f"{live_server.url}/#token={TOKEN}")
     page.wait_for_selector("#approve:not([disabled])", timeout=60_000)
     first = page.text_content("#proposal-id")
@@ -152,7 +159,7 @@ ORANGE_PIXELS = """() => {
 def test_the_dashboard_advises_on_a_users_video(video_server, browser):
     """The overlay on the user's own video, the proposal drawn as the one path, and Approve
     refused in words: no arm is connected."""
-    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    page = probe_page(browser, viewport={"width": 1400, "height": 1000})
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(f"{video_server.url}/#token={TOKEN}")
@@ -179,7 +186,7 @@ def test_the_dashboard_says_when_the_records_cannot_be_written(live_server, brow
     from tests.app.test_faults import Locked
 
     api = httpx.Client(base_url=live_server.url, headers=AUTH, timeout=10)
-    page = browser.new_page(viewport={"width": 1200, "height": 900})
+    page = probe_page(browser, viewport={"width": 1200, "height": 900})
     page.goto(f"{live_server.url}/#token={TOKEN}")
     page.wait_for_function("document.getElementById('link').textContent === 'live'",
                            timeout=30_000)
@@ -188,3 +195,21 @@ def test_the_dashboard_says_when_the_records_cannot_be_written(live_server, brow
         page.wait_for_selector("#records:not([hidden])", timeout=15_000)
         assert "locked" in page.text_content("#records")
     page.wait_for_selector("#records[hidden]", state="attached", timeout=15_000)
+
+
+@pytest.mark.slow
+def test_the_dashboard_runs_under_its_own_security_policy(live_server, browser):
+    """No bypass here: the page, its script, its live channel and its feed work within the
+    policy the server sends, and the browser reports no violation."""
+    api = httpx.Client(base_url=live_server.url, headers=AUTH, timeout=10)
+    api.post("/api/trials", json={"mode": "paper", "realtime": True})
+    page = browser.new_page(viewport={"width": 1200, "height": 900})
+    problems: list[str] = []
+    page.on("console", lambda m: problems.append(m.text)
+            if "Content Security Policy" in m.text else None)
+    page.on("pageerror", lambda e: problems.append(str(e)))
+    page.goto(f"{live_server.url}/#token={TOKEN}")
+    wait_for(lambda: page.evaluate("Number(document.body.dataset.frames || 0)") > 5, 30,
+             "frames drawn under the policy")
+    assert page.evaluate("document.getElementById('link').textContent") == "live"
+    assert problems == []

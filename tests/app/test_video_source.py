@@ -85,7 +85,7 @@ def test_auto_approve_is_refused_on_a_video(tmp_path, video):
 
     settings = Settings(token=TOKEN, db_path=str(tmp_path / "r.db"), viser_port=0,
                         allowed_hosts=("testserver",), spec=SourceSpec(str(video[0]), arm="none"),
-                        start_trial=False)
+                        start_trial=False, allow_auto_approve=True)
     with TestClient(create_app(settings)) as client:
         answer = client.post("/api/trials", headers=AUTH, json={"auto_approve": True})
         assert answer.status_code == 422 and "simulated arm only" in answer.json()["detail"]

@@ -10,7 +10,8 @@ from fastapi import Depends, HTTPException, Request, WebSocket, status
 from app.web.settings import Settings
 from app.web.supervisor import Supervisor
 
-__all__ = ["COOKIE", "Actor", "Reader", "SupervisorDep", "Writer", "check_websocket"]
+__all__ = ["COOKIE", "Actor", "Reader", "SettingsDep", "SupervisorDep", "Writer",
+           "check_websocket"]
 
 COOKIE = "clearfield_session"
 
@@ -86,6 +87,7 @@ def check_websocket(websocket: WebSocket, settings: Settings) -> int | None:
 
 
 SupervisorDep = Annotated[Supervisor, Depends(get_supervisor)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
 Reader = Depends(require_reader)
 Writer = Depends(require_writer)
 Actor = Annotated[str, Depends(actor)]

@@ -6,7 +6,15 @@ from contextlib import contextmanager
 
 from fastapi import APIRouter, HTTPException, Request, Response, status
 
-from app.web.api.deps import COOKIE, Actor, Reader, SupervisorDep, Writer, get_settings
+from app.web.api.deps import (
+    COOKIE,
+    Actor,
+    Reader,
+    SettingsDep,
+    SupervisorDep,
+    Writer,
+    get_settings,
+)
 from app.web.api.schemas import AbortResult, Decided, Health, TrialCreate, TrialCreated, VetoBody
 from app.web.recorder import StoreUnavailable
 from app.web.session import TrialRequest, TrialRequestError
@@ -60,8 +68,13 @@ def events(supervisor: SupervisorDep, after: int = 0, limit: int = 500) -> list[
 
 @router.post("/trials", status_code=status.HTTP_201_CREATED, response_model=TrialCreated,
              dependencies=[Writer], tags=["trials"])
-def create_trial(body: TrialCreate, supervisor: SupervisorDep) -> TrialCreated:
+def create_trial(body: TrialCreate, supervisor: SupervisorDep,
+                 settings: SettingsDep) -> TrialCreated:
     """Start a trial; it replaces the running one."""
+    if body.auto_approve and not settings.allow_auto_approve:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "auto_approve is off on this server "
+                            "(start it with clearfield serve --allow-auto-approve; simulated "
+                            "arm only)")
     request = TrialRequest(**body.model_dump())
     try:
         return TrialCreated(id=supervisor.start_trial(request))

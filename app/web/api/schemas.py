@@ -17,9 +17,10 @@ class Health(BaseModel):
 
 
 class TrialCreate(BaseModel):
-    """A trial to start: the wire form of app.web.session.TrialRequest (its defaults)."""
+    """A trial to start: the wire form of app.web.session.TrialRequest (its defaults).
+    Strict: no "yes" for true, no "5" for 5."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     scene: str = Field(TrialRequest.scene,
                        description="the scene; GET /api/config lists the valid ones")
@@ -37,7 +38,7 @@ class TrialCreated(BaseModel):
 
 
 class VetoBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     reason: str | None = Field(None, max_length=500)
 
