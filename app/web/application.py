@@ -14,6 +14,7 @@ from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from app.web.api import live, routes
 from app.web.api.deps import Reader
+from app.web.engine import EngineError
 from app.web.frames import FrameHub
 from app.web.guard import Guard
 from app.web.settings import Settings
@@ -104,6 +105,11 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
 
     if STATIC_DIR.is_dir():
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.exception_handler(EngineError)
+    async def engine_gone(request: Request, error: EngineError) -> JSONResponse:
+        return JSONResponse(status_code=503, content={
+            "detail": f"{error}: start a new trial (POST /api/trials) to go on"})
 
     @app.exception_handler(HTTPException)
     async def http_error(request: Request, error: HTTPException) -> JSONResponse:

@@ -134,10 +134,18 @@ class EngineClient:
         self._aborts = None
         self._abort_lock = threading.Lock()
         self._failure: str | None = None
+        self._stopping = False
+        self._dead_store = None  # the records, read here once the engine has died
+        self.death: str | None = None  # why the engine died, once it has
 
     def start(self) -> None:
         if self._process is not None:
             return
+        self._ready.clear()
+        self._failure, self.death, self._stopping = None, None, False
+        if self._dead_store is not None:
+            self._dead_store.close()
+            self._dead_store = None
         ctx = multiprocessing.get_context("spawn")
         self._commands, child_commands = ctx.Pipe()
         self._aborts, child_aborts = ctx.Pipe()
@@ -161,6 +169,7 @@ class EngineClient:
     def stop(self) -> None:
         if self._process is None:
             return
+        self._stopping = True
         try:
             with self._lock:
                 self._commands.send(("stop", (), {}))
@@ -178,6 +187,8 @@ class EngineClient:
             try:
                 message = out.recv()
             except (EOFError, OSError):
+                if not self._stopping and self._ready.is_set() and self._failure is None:
+                    self._died()
                 break
             kind = message[0]
             if kind == "frame":
@@ -194,8 +205,91 @@ class EngineClient:
                 self._failure = message[1]
                 self._ready.set()
 
+    def _died(self) -> None:
+        """The engine went away without being asked (killed, crashed): noticed at once (its
+        pipe closes). The running trial is recorded as failed, with why, from this process;
+        /api/health answers 503; the dashboard is told; a new trial starts a new engine."""
+        process = self._process
+        if process is not None:
+            process.join(timeout=0.2)
+        code = None if process is None else process.exitcode
+        self.death = (f"the engine process died (exit code {code})" if code is not None
+                      else "the engine process stopped answering")
+        log.error("%s; the running trial is marked failed", self.death)
+        try:
+            from app.web.store import Store
+
+            store = Store(self.settings.db_path, recover=False)
+            store.fail_running(self.death)
+            store.close()
+        except Exception:  # noqa: BLE001 - the state below still says what happened
+            log.exception("the failed trial could not be recorded")
+        version = (self._state[0] + 1) if self._state else 1
+        last = self._state[1] if self._state else {}
+        trial = last.get("trial")
+        if trial is not None:
+            trial = {**trial, "status": "failed", "error": self.death}
+        state = {**last, "phase": None, "trial": trial, "proposal": None, "arm": None,
+                 "phase_text": f"Stopped: {self.death}. Start a new trial to go on.",
+                 "engine": {"alive": False, "error": self.death}}
+        import json
+
+        self._state = (version, state, json.dumps({"type": "state", "state": state}))
+        for listener in list(self.listeners):
+            listener(version)
+
+    def health(self) -> str | None:
+        """None when the engine runs; otherwise why not."""
+        if self.death is not None:
+            return self.death
+        if self._process is None or not self._process.is_alive():
+            return "the engine process is not running"
+        return None
+
+    # The records stay readable after the engine died: read straight from the file.
+    def _records(self):
+        if self._dead_store is None:
+            from app.web.store import Store
+
+            self._dead_store = Store(self.settings.db_path, recover=False)
+        return self._dead_store
+
+    def trials(self) -> list[dict]:
+        if self.death is None:
+            return self._call("trials")
+        from app.web.supervisor import _stored_trial_view
+
+        return [_stored_trial_view(r) for r in self._records().trials()]
+
+    def trial_status(self, trial_id: str) -> dict | None:
+        if self.death is None:
+            return self._call("trial_status", trial_id)
+        from app.web.supervisor import _stored_trial_view
+
+        row = self._records().trial(trial_id)
+        return None if row is None else _stored_trial_view(row)
+
+    def proposal(self, proposal_id: str) -> dict | None:
+        if self.death is None:
+            return self._call("proposal", proposal_id)
+        return self._records().proposal(proposal_id)
+
+    def events(self, after: int = 0, limit: int = 500) -> list[dict]:
+        if self.death is None:
+            return self._call("events", after=after, limit=limit)
+        return self._records().events(after=after, limit=limit)
+
+    def start_trial(self, request):
+        """Start a trial; after the engine died, in a new engine."""
+        if self.death is not None:
+            self._process = None
+            self.start()
+        return self._call("start_trial", request)
+
     def _call(self, name: str, *args, **kwargs):
         with self._lock:  # one command at a time, each with its own answer
+            if self.death is not None:
+                raise EngineError(self.death)
             if self._process is None or not self._process.is_alive():
                 raise EngineError("the engine process is not running")
             try:

@@ -86,7 +86,7 @@ class Store:
             throwaway one.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, recover: bool = True) -> None:
         self.path = str(path)
         if self.path != ":memory:":
             _prepare(Path(self.path))
@@ -100,16 +100,20 @@ class Store:
                     self._db.execute("PRAGMA journal_mode=WAL")
                 self._db.execute("PRAGMA synchronous=FULL")  # a decision is on disk when we act
                 self._db.executescript(_SCHEMA)
+            if recover:
                 # A trial that was running when the server stopped did not finish, and an
                 # execution that was running then was interrupted.
-                now = time.time()
-                self._db.execute("UPDATE trials SET status='failed', error='the server stopped "
-                                 "during the trial', ended_at=? WHERE status='running'", (now,))
-                self._db.execute("UPDATE proposals SET status='interrupted', reason='the "
-                                 "server stopped during the execution' WHERE "
-                                 "status='executing'")
+                self.fail_running("the server stopped during the trial")
         except sqlite3.Error as error:
             raise StoreError(f"{self.path}: {_cause(error)}") from None
+
+    def fail_running(self, reason: str) -> None:
+        """Trials still running end as failed with `reason`; executions as interrupted."""
+        with self._lock:
+            self._db.execute("UPDATE trials SET status='failed', error=?, ended_at=? WHERE "
+                             "status='running'", (reason, time.time()))
+            self._db.execute("UPDATE proposals SET status='interrupted', reason=? WHERE "
+                             "status='executing'", (f"{reason}, during the execution",))
 
     def close(self) -> None:
         with self._lock:

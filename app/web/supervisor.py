@@ -143,6 +143,12 @@ class Supervisor:
                 self._live = None
         self.recorder.close()
 
+    def health(self) -> str | None:
+        """None while the loop thread runs; otherwise why not."""
+        if self._thread is None or not self._thread.is_alive():
+            return "the trial loop is not running"
+        return None
+
     def start_trial(self, request: TrialRequest) -> str:
         """Start a trial (a session on the supervised source), replacing the running one."""
         if request.auto_approve and not self.spec.simulated:

@@ -146,3 +146,32 @@ def test_the_loop_survives_a_store_that_fails_as_an_execution_ends(tmp_path):
     assert approvals == store.trial(first)["metrics"]["executions"] + unstarted
     assert any(e["kind"] == "declined" and "could not be recorded" in e["detail"]["reason"]
                for e in events)
+
+
+@pytest.mark.slow
+def test_a_killed_engine_is_noticed_at_once_and_a_new_trial_starts_a_new_one(live_server):
+    import os
+    import signal
+
+    api = httpx.Client(base_url=live_server.url, headers=AUTH, timeout=10)
+    pid = executing(api)
+    engine = live_server.app.state.supervisor._process
+    os.kill(engine.pid, signal.SIGKILL)
+    killed = time.perf_counter()
+    wait_for(lambda: api.get("/api/health").status_code == 503, 5, "health to say so")
+    noticed_s = time.perf_counter() - killed
+    assert noticed_s < 0.5, noticed_s
+    health = api.get("/api/health").json()
+    assert "engine process died" in health["detail"]
+    state = api.get("/api/state").json()
+    assert state["engine"]["alive"] is False and "died" in state["phase_text"]
+    trial = next(t for t in api.get("/api/trials").json() if t["status"] != "running")
+    assert trial["status"] == "failed" and "died" in trial["error"]
+    assert api.get(f"/api/proposals/{pid}").status_code in (200, 503)
+    # Other routes answer with why, not a bare 500.
+    refused = api.post(f"/api/proposals/{pid}/veto")
+    assert refused.status_code == 503 and "POST /api/trials" in refused.json()["detail"]
+    # A new trial brings a new engine.
+    assert api.post("/api/trials", json={"mode": "paper", "realtime": True}).status_code == 201
+    wait_for(lambda: api.get("/api/health").status_code == 200, 30, "the new engine")
+    wait_for(lambda: api.get("/api/state").json()["phase"] == "DETECTING", 30, "a new trial")

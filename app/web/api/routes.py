@@ -40,8 +40,13 @@ def _refusals():
         raise HTTPException(status.HTTP_409_CONFLICT, str(error)) from None
 
 
-@router.get("/health", response_model=Health, tags=["status"])
-def health() -> Health:
+@router.get("/health", response_model=Health, tags=["status"],
+            responses={503: {"description": "the engine (the loop) is not running; detail "
+                                            "says why"}})
+def health(supervisor: SupervisorDep) -> Health:
+    problem = supervisor.health()
+    if problem is not None:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, problem)
     return Health()
 
 
