@@ -32,14 +32,58 @@ class EngineError(RuntimeError):
     """The engine process failed or went away."""
 
 
-class _PipeHub:
-    """The engine's side of the FrameHub: every packet goes to the server, once."""
+class Outbox:
+    """What the engine sends the server, never in the loop's way: the newest message of
+    each kind waits in a slot, and a thread of its own writes the slots to the pipe. If the
+    server stops reading, that thread blocks; the loop goes on, and older frames and states
+    are replaced (counted in `dropped`), never queued.
 
-    def __init__(self, out) -> None:
-        self.out = out
+    Args:
+        pipe: the connection to the server (anything with `send`).
+    """
 
-    def publish(self, packet) -> None:
-        self.out.send(("frame", packet))
+    def __init__(self, pipe) -> None:
+        self.pipe = pipe
+        self._slots: dict[str, tuple] = {}
+        self._order: list[str] = []
+        self._cv = threading.Condition()
+        self._closed = False
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name="clearfield-outbox",
+                                        daemon=True)
+        self._thread.start()
+
+    def send(self, message: tuple) -> None:
+        """Offer a message (its kind is message[0]); returns at once."""
+        kind = message[0]
+        with self._cv:
+            if kind in self._slots:
+                self.dropped += 1
+            else:
+                self._order.append(kind)
+            self._slots[kind] = message
+            self._cv.notify()
+
+    def publish(self, packet) -> None:  # the FrameHub's method: frames go out newest-first
+        self.send(("frame", packet))
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._order and not self._closed:
+                    self._cv.wait()
+                if not self._order:
+                    return
+                message = self._slots.pop(self._order.pop(0))
+            try:
+                self.pipe.send(message)
+            except (BrokenPipeError, EOFError, OSError):
+                return
 
 
 def _serve_aborts(supervisor, aborts) -> None:  # pragma: no cover - subprocess
@@ -72,26 +116,19 @@ def _engine_main(settings: Settings, commands, out, aborts) -> None:  # pragma: 
         out.send(("failed", f"{type(error).__name__}: {error}"))
         return
     view, viser_server = make_view(settings)
-    out_lock = threading.Lock()
-
-    class LockedOut:  # the loop thread and this thread both send
-        def send(self, message) -> None:
-            with out_lock:
-                out.send(message)
-
-    locked = LockedOut()
-    supervisor = Supervisor(store, _PipeHub(locked), settings.expiry_s,
+    outbox = Outbox(out)
+    supervisor = Supervisor(store, outbox, settings.expiry_s,
                             settings.cooldown_s, view=view, spec=settings.spec)
 
     def on_state(version: int) -> None:  # called under the supervisor's lock
         _, text = supervisor.state_json()
-        locked.send(("state", version, supervisor.state(), text))
+        outbox.send(("state", version, supervisor.state(), text))
 
     supervisor.listeners.append(on_state)
     supervisor.start()
     threading.Thread(target=_serve_aborts, args=(supervisor, aborts), daemon=True,
                      name="clearfield-aborts").start()
-    locked.send(("ready", viser_server.get_port() if viser_server else None))
+    outbox.send(("ready", viser_server.get_port() if viser_server else None))
     try:
         while True:
             try:

@@ -175,3 +175,29 @@ def test_a_killed_engine_is_noticed_at_once_and_a_new_trial_starts_a_new_one(liv
     assert api.post("/api/trials", json={"mode": "paper", "realtime": True}).status_code == 201
     wait_for(lambda: api.get("/api/health").status_code == 200, 30, "the new engine")
     wait_for(lambda: api.get("/api/state").json()["phase"] == "DETECTING", 30, "a new trial")
+
+
+def test_the_engine_never_blocks_on_a_server_that_stopped_reading():
+    """Finding 7: frames and states for a server that does not read are replaced, not
+    queued, and never hold up the sender (the loop)."""
+    import multiprocessing
+
+    from app.web.engine import Outbox
+
+    server_end, engine_end = multiprocessing.Pipe(duplex=False)
+    outbox = Outbox(engine_end)
+    frame = b"x" * 200_000  # far more than a pipe's buffer
+    started = time.perf_counter()
+    for k in range(300):  # ten seconds of frames and states at 30 Hz
+        outbox.publish((k, frame))
+        outbox.send(("state", k, {}, "{}"))
+    assert time.perf_counter() - started < 0.5
+    assert outbox.dropped > 500
+    seen = {}
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and seen != {"frame": 299, "state": 299}:
+        if server_end.poll(0.5):
+            message = server_end.recv()
+            seen[message[0]] = message[1][0] if message[0] == "frame" else message[1]
+    assert seen == {"frame": 299, "state": 299}  # the newest of each reaches the server
+    outbox.close()
