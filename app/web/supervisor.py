@@ -252,7 +252,7 @@ class Supervisor:
                         status="aborted")
             self._refresh_state()
             return {"aborted": True, "proposal_id": record.id if record else None,
-                    "time_s": now, "hold_latency_ms": held_ms,
+                    "time_s": now, "hold_latency_ms": held_ms, "asked_s": asked,
                     "arm": live.session.arm()}
 
     # -- reading --------------------------------------------------------------------------

@@ -201,3 +201,35 @@ def test_the_engine_never_blocks_on_a_server_that_stopped_reading():
             seen[message[0]] = message[1][0] if message[0] == "frame" else message[1]
     assert seen == {"frame": 299, "state": 299}  # the newest of each reaches the server
     outbox.close()
+
+
+@pytest.mark.slow
+def test_an_abort_goes_ahead_of_fifty_readers(live_server):
+    """Finding 6: with 50 clients reading /api/trials, an abort still holds the arm at
+    once, and the latency it reports counts from the request's arrival."""
+    import threading
+
+    api = httpx.Client(base_url=live_server.url, headers=AUTH, timeout=30)
+    executing(api)
+    stop = threading.Event()
+
+    def read():
+        with httpx.Client(base_url=live_server.url, headers=AUTH, timeout=30) as reader:
+            while not stop.is_set():
+                reader.get("/api/trials")
+
+    readers = [threading.Thread(target=read, daemon=True) for _ in range(50)]
+    for thread in readers:
+        thread.start()
+    try:
+        time.sleep(1.0)  # the readers fill the server's worker threads
+        asked = time.perf_counter()
+        result = api.post("/api/abort").json()
+        round_trip_ms = 1000 * (time.perf_counter() - asked)
+    finally:
+        stop.set()
+        for thread in readers:
+            thread.join(timeout=30)
+    assert result["aborted"] is True
+    assert round_trip_ms < 500.0, round_trip_ms
+    assert 0.0 < result["hold_latency_ms"] <= round_trip_ms

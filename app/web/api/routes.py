@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
+import anyio
 from fastapi import APIRouter, HTTPException, Request, Response, status
 
 from app.web.api.deps import (
@@ -131,7 +132,18 @@ def veto(proposal_id: str, supervisor: SupervisorDep, who: Actor,
     return Decided(id=record.id, status=str(record.status), changed=True)
 
 
+# Aborts have threads of their own: they never wait for a worker that reads are holding.
+_ABORT_THREADS = anyio.CapacityLimiter(4)
+
+
 @router.post("/abort", response_model=AbortResult, dependencies=[Writer], tags=["control"])
-def abort(supervisor: SupervisorDep, who: Actor) -> AbortResult:
-    """Hold the arm now; a harmless no-op when nothing is executing."""
-    return AbortResult(**supervisor.abort(who))
+async def abort(request: Request, supervisor: SupervisorDep, who: Actor) -> AbortResult:
+    """Hold the arm now; a harmless no-op when nothing is executing. `hold_latency_ms` is
+    measured from the request's arrival at the server."""
+    result = await anyio.to_thread.run_sync(supervisor.abort, who, limiter=_ABORT_THREADS)
+    arrived_s = request.scope.get("state", {}).get("arrived_s")
+    if result.get("aborted") and arrived_s is not None:
+        result = {**result, "hold_latency_ms": result["hold_latency_ms"]
+                  + 1000.0 * max(0.0, result.get("asked_s", arrived_s) - arrived_s)}
+    result.pop("asked_s", None)
+    return AbortResult(**result)
