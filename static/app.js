@@ -299,7 +299,7 @@ async function start() {
   }
   const config = await api("GET", "/api/config");
   if (config.viser_url) {
-    $("viser").src = config.viser_url.replace("HOST", location.hostname);
+    $("viser").src = config.viser_url;  // same origin, behind the session cookie
   } else { $("viser").hidden = true; $("viser-missing").hidden = false; }
   for (const name of config.scenes.cavity || []) {
     const option = document.createElement("option"); option.textContent = name;

@@ -12,7 +12,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
-from app.web.api import live, routes
+from app.web.api import live, routes, viser_proxy
 from app.web.api.deps import Reader
 from app.web.engine import EngineError
 from app.web.frames import FrameHub
@@ -29,14 +29,15 @@ log = logging.getLogger("clearfield.server")
 
 
 def create_app(settings: Settings, supervisor: Supervisor | None = None,
-               viser_url: str | None = None) -> FastAPI:
+               viser_port: int | None = None) -> FastAPI:
     """The FastAPI app around a supervision session.
 
     Args:
         settings: where it listens, the token, the database.
         supervisor: the session (default: a new one on `settings.db_path`); the app starts
             its loop thread at start-up and stops it at shutdown.
-        viser_url: where the dashboard finds the 3D view (None: no 3D view).
+        viser_port: the 3D view's loopback port when viser runs in this process (None:
+            the engine's, or no 3D view); the dashboard reaches it only at /viser/.
     """
     hub = supervisor.hub if supervisor is not None else FrameHub()
     if supervisor is None:
@@ -57,7 +58,7 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
                               "moves; abort at any time. Every endpoint but /api/health "
                               "and the dashboard's files needs the access token.")
     app.state.settings, app.state.supervisor, app.state.hub = settings, supervisor, hub
-    app.state.viser_url = viser_url
+    app.state.viser_port = viser_port
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.hosts)
     app.add_middleware(Guard, token=settings.token)  # outermost: before any body is read
 
@@ -71,13 +72,14 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
 
     app.include_router(routes.router)
     app.include_router(live.router)
+    app.include_router(viser_proxy.router)
 
     @app.get("/api/config", dependencies=[Reader], tags=["status"])
     def config() -> dict:
         """What the dashboard needs to know: the 3D view's address, the valid choices."""
         from sim.scenes import get_scene
-        port = getattr(supervisor, "viser_port", None)  # the engine's, once it runs
-        url = app.state.viser_url or (f"http://HOST:{port}/" if port else None)
+        port = getattr(supervisor, "viser_port", None) or app.state.viser_port
+        url = "/viser/" if port else None  # behind the token (app.web.api.viser_proxy)
         spec = settings.spec
         return {"viser_url": url,
                 "scenes": {s: list(get_scene(s).injections) for s in TRIAL_SCENES},

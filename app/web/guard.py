@@ -25,12 +25,18 @@ log = logging.getLogger("clearfield.guard")
 SECURITY_HEADERS = [
     (b"content-security-policy",
      b"default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
-     b"img-src 'self' data: blob:; connect-src 'self'; frame-src 'self' http: https:; "
+     b"img-src 'self' data: blob:; connect-src 'self'; frame-src 'self'; "
      b"frame-ancestors 'none'; base-uri 'none'; form-action 'self'"),
     (b"x-content-type-options", b"nosniff"),
     (b"referrer-policy", b"no-referrer"),
     (b"x-frame-options", b"DENY"),
 ]
+# The 3D view (viser's client, through app.web.api.viser_proxy) unpacks its code at run
+# time: inline scripts, WebAssembly and workers, on its own path only, framed only here.
+VISER_CSP = (b"default-src 'self'; script-src 'self' 'unsafe-inline' 'unsafe-eval' "
+             b"'wasm-unsafe-eval' blob:; style-src 'self' 'unsafe-inline'; img-src 'self' "
+             b"data: blob:; connect-src 'self' data: blob:; worker-src 'self' blob:; "
+             b"font-src 'self' data:; frame-ancestors 'self'; base-uri 'none'")
 WRITES = {"POST", "PUT", "PATCH", "DELETE"}
 
 
@@ -59,11 +65,18 @@ class Guard:
             return
         scope.setdefault("state", {})["arrived_s"] = time.perf_counter()
 
+        secured = SECURITY_HEADERS
+        if scope.get("path", "").startswith("/viser/"):
+            secured = [(b"content-security-policy", VISER_CSP)] + [
+                (k, v) for k, v in SECURITY_HEADERS
+                if k not in (b"content-security-policy", b"x-frame-options")] + [
+                (b"x-frame-options", b"SAMEORIGIN")]
+
         async def send_secured(message):
             if message["type"] == "http.response.start":
                 headers = [h for h in message.get("headers", [])
-                           if h[0].lower() not in {k for k, _ in SECURITY_HEADERS}]
-                message = {**message, "headers": headers + SECURITY_HEADERS}
+                           if h[0].lower() not in {k for k, _ in secured}]
+                message = {**message, "headers": headers + secured}
             await send(message)
 
         client = (scope.get("client") or ("?", 0))[0]

@@ -48,6 +48,8 @@ def add_parser(commands) -> None:
     p.add_argument("--db", default="clearfield.db", help="the SQLite records")
     p.add_argument("--headless", action="store_true",
                    help="no real-time pacing: the simulation runs as fast as it can")
+    p.add_argument("--no-3d-image", action="store_true",
+                   help="keep the endoscope frame off the 3D view")
     p.add_argument("--allow-auto-approve", action="store_true",
                    help="let a trial ask for auto_approve (simulated arm only; off by default)")
     p.add_argument("--no-trial", action="store_true", help="start without a trial "
@@ -69,7 +71,8 @@ def _cmd(args: argparse.Namespace) -> int:
     settings = Settings(host=args.host, port=args.port, viser_port=viser_port,
                         db_path=args.db, allowed_hosts=hosts, trial=trial, spec=spec,
                         start_trial=not args.no_trial,
-                        allow_auto_approve=args.allow_auto_approve)
+                        allow_auto_approve=args.allow_auto_approve,
+                        show_3d_image=not args.no_3d_image)
     from app.web.store import Store
     Store(settings.db_path).close()  # a bad --db fails here, in one line, before anything runs
     return serve(settings)
@@ -79,10 +82,16 @@ def make_view(settings: Settings):
     """The 3D view and its viser server, or (None, None) when settings.viser_port is 0."""
     if not settings.viser_port:
         return None, None
-    from app.web.scene3d import FieldView3D, start_viser
+    import functools
 
-    viser_server = start_viser(settings.host, settings.viser_port)
-    return _LazyView(viser_server, FieldView3D), viser_server
+    from app.web.scene3d import FieldView3D, ViewParams, start_viser
+
+    # Loopback only, whatever --host says: the dashboard reaches it through /viser/, which
+    # needs the token (app.web.api.viser_proxy).
+    viser_server = start_viser("127.0.0.1", settings.viser_port)
+    factory = functools.partial(FieldView3D, params=ViewParams(
+        show_image=settings.show_3d_image))
+    return _LazyView(viser_server, factory), viser_server
 
 
 def build(settings: Settings, engine: bool = True):
@@ -102,7 +111,8 @@ def build(settings: Settings, engine: bool = True):
     view, viser_server = make_view(settings)
     supervisor = Supervisor(Store(settings.db_path), FrameHub(), settings.expiry_s,
                             settings.cooldown_s, view=view, spec=settings.spec)
-    return create_app(settings, supervisor), viser_server
+    port = viser_server.get_port() if viser_server is not None else None
+    return create_app(settings, supervisor, viser_port=port), viser_server
 
 
 class _LazyView:

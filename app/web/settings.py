@@ -65,6 +65,7 @@ class Settings:
     spec: SourceSpec = SourceSpec()
     start_trial: bool = True
     allow_auto_approve: bool = False  # `clearfield serve --allow-auto-approve`: sim arm only
+    show_3d_image: bool = True  # the endoscope frame on the 3D view (--no-3d-image: off)
 
     def __post_init__(self) -> None:
         bits = token_bits(self.token)

@@ -213,3 +213,30 @@ def test_the_dashboard_runs_under_its_own_security_policy(live_server, browser):
              "frames drawn under the policy")
     assert page.evaluate("document.getElementById('link').textContent") == "live"
     assert problems == []
+
+
+@pytest.mark.slow
+def test_the_3d_view_runs_behind_the_token_under_its_policy(tmp_path, browser):
+    """Viser's client, served through /viser/ under its own policy, connects and shows the
+    scene inside the dashboard (no CSP bypass here)."""
+    import socket
+
+    from app.web.settings import Settings
+    from tests.app.conftest import LiveServer
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    settings = Settings(token=TOKEN, db_path=str(tmp_path / "r.db"), viser_port=port,
+                        allowed_hosts=("127.0.0.1", "localhost"))
+    with LiveServer(settings) as server:
+        page = browser.new_page(viewport={"width": 1200, "height": 900})
+        problems: list[str] = []
+        page.on("console", lambda m: problems.append(m.text)
+                if "Content Security Policy" in m.text else None)
+        page.goto(f"{server.url}/#token={TOKEN}")
+        view = page.frame_locator("#viser")
+        view.get_by_text("Connected").first.wait_for(timeout=60_000)
+        assert page.evaluate("document.getElementById('viser').getAttribute('src')") == \
+            "/viser/"
+        assert problems == []

@@ -62,8 +62,10 @@ def test_serve_prints_its_address_and_runs_a_trial(tmp_path, token_from_env):
                          else None, 30, "the first trial")
         assert state["trial"]["injection"] == "top-left" and state["trial"]["mode"] == "paper"
         config = httpx.get(f"{url}/api/config", headers=auth).json()
-        assert config["viser_url"] == f"http://HOST:{viser_port}/"
-        assert httpx.get(f"http://127.0.0.1:{viser_port}/").status_code == 200  # the 3D view
+        assert config["viser_url"] == "/viser/"
+        assert httpx.get(f"{url}/viser/").status_code == 401  # behind the token
+        view = httpx.get(f"{url}/viser/", headers=auth)
+        assert view.status_code == 200 and "<html" in view.text.lower()
         # Decisions cross into the engine process and its refusals come back as they were.
         assert httpx.post(f"{url}/api/proposals/nope/approve", headers=auth).status_code == 404
         def proposal():
