@@ -103,17 +103,19 @@ class Store:
             if recover:
                 # A trial that was running when the server stopped did not finish, and an
                 # execution that was running then was interrupted.
-                self.fail_running("the server stopped during the trial")
+                self.fail_running("the server stopped during the trial",
+                                  "the server stopped during the execution")
         except sqlite3.Error as error:
             raise StoreError(f"{self.path}: {_cause(error)}") from None
 
-    def fail_running(self, reason: str) -> None:
-        """Trials still running end as failed with `reason`; executions as interrupted."""
+    def fail_running(self, reason: str, execution_reason: str | None = None) -> None:
+        """Trials still running end as failed with `reason`; executions as interrupted
+        (with `execution_reason`, default `reason`)."""
         with self._lock:
             self._db.execute("UPDATE trials SET status='failed', error=?, ended_at=? WHERE "
                              "status='running'", (reason, time.time()))
             self._db.execute("UPDATE proposals SET status='interrupted', reason=? WHERE "
-                             "status='executing'", (f"{reason}, during the execution",))
+                             "status='executing'", (execution_reason or reason,))
 
     def close(self) -> None:
         with self._lock:
