@@ -119,10 +119,16 @@ class Supervisor:
         self.recorder = Recorder(on_change=self._records_changed)
 
     def _records_changed(self) -> None:
+        """The recorder's backlog or error changed (its own thread): the next tick shows
+        it; with no trial ticking, now, if the lock is free. Never waits for the lock: a
+        tick may be flushing the recorder under it."""
         self._dirty = True
-        if self._live is None or self._live.status != "running":
-            with self._lock:
+        if (self._live is None or self._live.status != "running") and \
+                self._lock.acquire(blocking=False):
+            try:
                 self._refresh_state()
+            finally:
+                self._lock.release()
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
