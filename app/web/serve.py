@@ -136,6 +136,8 @@ def serve(settings: Settings) -> int:
     """Run until interrupted."""
     import uvicorn
 
+    from app.web.connections import server_config
+
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     app, viser_server = build(settings)
     source = "from $" + TOKEN_ENV if os.environ.get(TOKEN_ENV) else "generated for this run"
@@ -146,8 +148,7 @@ def serve(settings: Settings) -> int:
     # Access logs off: nothing logs request headers, and the token is never in a URL path.
     # No per-message deflate: the frames are JPEG already, and compressing them again for
     # each client would undo "encoded once for all clients".
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
-                            access_log=False, ws_per_message_deflate=False)
+    config = server_config(app, host=settings.host, port=settings.port, log_level="warning")
     try:
         uvicorn.Server(config).run()  # returns on Ctrl-C, after the lifespan's shutdown
     except KeyboardInterrupt:
@@ -172,9 +173,9 @@ class ServerThread:
         self.sock = socket.socket()
         self.sock.bind((host, 0))
         self.host, self.port = host, self.sock.getsockname()[1]
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning",
-                                                    access_log=False,
-                                                    ws_per_message_deflate=False))
+        from app.web.connections import server_config
+
+        self.server = uvicorn.Server(server_config(app, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
                                        daemon=True)
 
