@@ -13,6 +13,7 @@ first and are recorded after, as `LoopEvent`s.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import enum
 import itertools
@@ -46,6 +47,7 @@ from core.residual import residual_blood
 __all__ = ["MODES", "AutonomyLoop", "Decision", "ExecutionHook", "LoopConfig", "LoopEvent",
            "LoopMetrics", "Mode", "Phase", "Proposal", "auto_approve", "wait"]
 
+MAX_EVENTS = 10_000  # the loop's own history of events; a long session drops the oldest
 _OCCLUSION_KERNEL = np.ones((9, 41), np.uint8)  # 20 px each side along the stereo baseline
 Mode = Literal["paper", "closed-loop"]
 MODES: tuple[str, ...] = get_args(Mode)
@@ -164,6 +166,7 @@ class LoopMetrics:
     ready_s: float | None = None  # first trajectory ready
     execute_start_s: float | None = None
     execute_end_s: float | None = None
+    proposals: int = 0
     executions: int = 0
     path_length_mm: float = 0.0
     aborted: bool = False
@@ -221,7 +224,8 @@ class AutonomyLoop:
         self.last_frame: Frame | None = None
         self.last_result: FrameResult | None = None
         self.metrics = LoopMetrics()
-        self.events: list[LoopEvent] = []
+        # The newest events (the app records every one through on_event as it comes).
+        self.events: collections.deque[LoopEvent] = collections.deque(maxlen=MAX_EVENTS)
         self.fault: str | None = None
         self.reference: _Reference | None = None
         self._ids = itertools.count(1)
@@ -294,12 +298,7 @@ class AutonomyLoop:
     def stop(self, reason: str) -> None:
         """End the loop: the arm holds where it is, the valve closes."""
         now = self.clock.now_s()
-        self._hold_arm()
-        self.resting = False
-        if self.phase is Phase.EXECUTING:
-            self._end_execution(now)
-        self._set_valve(False, now)
-        self.proposal = None
+        self._halt(now)
         self.phase = Phase.DONE
         self._emit("stop", now, reason=reason)
 
@@ -348,13 +347,19 @@ class AutonomyLoop:
             return f"hold() refused: {error}"
         return None
 
-    def _fault(self, reason: str, now: float) -> None:
-        refused = self._hold_arm()  # first: the arm stops
+    def _halt(self, now: float) -> str | None:
+        """Hold the arm (first), end any execution, close the valve, drop the proposal;
+        the arm's refusal to hold, if any."""
+        refused = self._hold_arm()
         self.resting = False
         if self.phase is Phase.EXECUTING:
             self._end_execution(now)
         self._set_valve(False, now)
         self.proposal = None
+        return refused
+
+    def _fault(self, reason: str, now: float) -> None:
+        refused = self._halt(now)  # first: the arm stops
         self.phase = Phase.HOLDING
         self.fault = reason if refused is None else f"{reason}; {refused}"
         self.metrics.faults += 1
@@ -544,6 +549,7 @@ class AutonomyLoop:
         self.proposal = Proposal(next(self._ids), now, np.asarray(trajectory_px).copy(),
                                  waypoints)
         self._last_skip = None
+        self.metrics.proposals += 1
         if self.metrics.ready_s is None:
             self.metrics.ready_s = now
         self.phase = Phase.PROPOSED

@@ -88,14 +88,14 @@ class SimArm(Arm):
 class SimValve(SuctionValve):
     """The suction tool's valve: the simulated tip drinks only while it is open."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: SteppingClock) -> None:
+        self.clock = clock
         self._open = False
-        self.log: list[tuple[float, bool]] = []
-        self.clock: SteppingClock | None = None
+        self.log: list[tuple[float, bool]] = []  # (time s, open) for every command
 
     def set_open(self, is_open: bool) -> None:
         self._open = bool(is_open)
-        self.log.append((self.clock.now_s() if self.clock else 0.0, self._open))
+        self.log.append((self.clock.now_s(), self._open))
 
     @property
     def is_open(self) -> bool:
@@ -183,8 +183,7 @@ class SimWorld:
         self.psm.enable()
         self.psm.home()
         self.arm = SimArm(self.psm, self.clock)
-        self.valve = SimValve()
-        self.valve.clock = self.clock
+        self.valve = SimValve(self.clock)
         self.max_penetration_mm = 0.0
         self.camera = SimCamera(self)
         self.calibration = self._calibration(calibration_error_deg, calibration_error_mm,

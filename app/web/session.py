@@ -250,11 +250,11 @@ class VideoSession:
                 "blood_area_pct": float(result.region.mean() * 100.0) if result else 0.0,
                 "frame": None if frame is None else frame.index,
                 "frames_dropped": getattr(self.frames, "dropped", 0),
-                "proposals": sum(e.kind == "proposal" for e in self.loop.events)}
+                "proposals": self.loop.metrics.proposals}
 
     def metrics(self) -> dict:
         m = self.loop.metrics
-        return {"ready_s": m.ready_s, "proposals": self.figures()["proposals"],
+        return {"ready_s": m.ready_s, "proposals": m.proposals,
                 "end_reason": self._end_reason, "duration_s": self.time_s}
 
     def arm(self) -> None:

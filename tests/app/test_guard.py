@@ -22,22 +22,17 @@ def server(settings):
         yield running
 
 
-def raw(server, request: bytes, body: bytes = b"", timeout_s: float = 5.0) -> bytes:
+def answer_to_headers(server, head: bytes, timeout_s: float = 5.0) -> bytes:
+    """Send only a request's headers and read the server's answer (its head at least)."""
     with socket.create_connection((server.host, server.port), timeout=timeout_s) as s:
-        s.sendall(request + body)
-        s.shutdown(socket.SHUT_WR) if body else None
-        chunks = []
-        while True:
-            try:
-                chunk = s.recv(65536)
-            except TimeoutError:
-                break
+        s.sendall(head)
+        received = b""
+        while b"\r\n\r\n" not in received:
+            chunk = s.recv(65536)
             if not chunk:
                 break
-            chunks.append(chunk)
-            if b"\r\n\r\n" in b"".join(chunks) and not body:
-                break
-        return b"".join(chunks)
+            received += chunk
+        return received
 
 
 def test_every_response_carries_the_security_headers(server):
@@ -56,7 +51,7 @@ def test_an_unauthenticated_huge_body_is_refused_before_it_is_sent(server):
     head = (f"POST /api/trials HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json"
             f"\r\nContent-Length: {100 * 2**20}\r\n\r\n").encode()
     started = time.monotonic()
-    answer = raw(server, head)  # the 100 MB never follow
+    answer = answer_to_headers(server, head)  # the 100 MB never follow
     assert answer.startswith(b"HTTP/1.1 401") and time.monotonic() - started < 2.0
 
 
