@@ -299,6 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench_suction.set_defaults(func=cmd_bench_suction)
     from app.web.serve import add_parser as add_serve
     add_serve(commands)
+    from app.web.users import add_parser as add_users
+    add_users(commands)
     from app.lab.train import add_parser as add_train
     add_train(commands)
     return parser

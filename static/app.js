@@ -20,7 +20,7 @@ function takeToken() {
 }
 
 async function api(method, path, body) {
-  const headers = { "Authorization": `Bearer ${ui.token}`, "X-ClearField-Actor": "dashboard" };
+  const headers = { "Authorization": `Bearer ${ui.token}` };
   if (body !== undefined) headers["Content-Type"] = "application/json";
   const response = await fetch(path, {
     method, headers, body: body === undefined ? undefined : JSON.stringify(body),
@@ -291,7 +291,10 @@ async function start() {
     };
     return;
   }
-  try { await api("POST", "/api/session"); } catch (error) {
+  try {
+    const me = await api("POST", "/api/session");
+    $("who").textContent = `signed in as ${me.name}`;
+  } catch (error) {
     sessionStorage.removeItem(TOKEN_KEY);
     say(`The access token was refused (${error.message}). Open the address clearfield serve printed.`, "error");
     $("login").hidden = false;

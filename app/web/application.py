@@ -20,6 +20,7 @@ from app.web.guard import Guard
 from app.web.settings import Settings
 from app.web.store import Store
 from app.web.supervisor import TRIAL_SCENES, Supervisor
+from app.web.users import Credentials
 from core.autonomy import MODES
 
 __all__ = ["STATIC_DIR", "create_app"]
@@ -44,13 +45,17 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
         supervisor = Supervisor(Store(settings.db_path), hub, settings.expiry_s,
                                 settings.cooldown_s, spec=settings.spec)
 
+    credentials = Credentials(settings.token, settings.db_path)
+
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        credentials.start()
         supervisor.start()
         if settings.start_trial:
             supervisor.start_trial(settings.trial)
         yield
         supervisor.stop()
+        credentials.stop()
 
     app = FastAPI(title="ClearField supervision", lifespan=lifespan, docs_url=None,
                   openapi_url=None,
@@ -58,9 +63,9 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
                               "moves; abort at any time. Every endpoint but /api/health "
                               "and the dashboard's files needs the access token.")
     app.state.settings, app.state.supervisor, app.state.hub = settings, supervisor, hub
-    app.state.viser_port = viser_port
+    app.state.viser_port, app.state.credentials = viser_port, credentials
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.hosts)
-    app.add_middleware(Guard, token=settings.token)  # outermost: before any body is read
+    app.add_middleware(Guard, credentials=credentials)  # outermost: before any body is read
 
     @app.exception_handler(RequestValidationError)
     async def unreadable(request: Request, error: RequestValidationError) -> JSONResponse:

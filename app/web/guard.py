@@ -1,7 +1,8 @@
 """The app's outer wall, before any route reads a byte of the body (pure ASGI).
 
-- Requests that change anything (POST, PUT, PATCH, DELETE under /api/) must carry the
-  token as a bearer header: refused with 401/403 before their body is read.
+- Requests that change anything (POST, PUT, PATCH, DELETE under /api/) must carry a
+  valid token (app.web.users.Credentials) as a bearer header: refused with 401/403
+  before their body is read.
 - Bodies are capped (`max_body_bytes`, 64 kB): a larger Content-Length is refused with 413
   at once, and a chunked body is cut off with 413 once it passes the cap.
 - Repeated wrong tokens from one address are refused with 429 for a while, and logged
@@ -13,7 +14,6 @@
 from __future__ import annotations
 
 import collections
-import hmac
 import json
 import logging
 import time
@@ -45,15 +45,15 @@ class Guard:
 
     Args:
         app: the ASGI app inside.
-        token: the access token.
+        credentials: who may use the app (app.web.users.Credentials).
         max_body_bytes: the largest body accepted.
         max_failures, window_s, lockout_s: more than max_failures wrong tokens from one
             address within window_s: refused with 429 for lockout_s.
     """
 
-    def __init__(self, app, token: str, max_body_bytes: int = 64 * 1024,
+    def __init__(self, app, credentials, max_body_bytes: int = 64 * 1024,
                  max_failures: int = 10, window_s: float = 60.0, lockout_s: float = 60.0):
-        self.app, self.token = app, token.encode()
+        self.app, self.credentials = app, credentials
         self.max_body_bytes = max_body_bytes
         self.max_failures, self.window_s, self.lockout_s = max_failures, window_s, lockout_s
         self._failures: dict[str, collections.deque] = {}
@@ -137,7 +137,7 @@ class Guard:
         if scheme.lower() != b"bearer" or not value:
             return (401, "this needs the access token: send 'Authorization: Bearer <token>'",
                     [(b"www-authenticate", b"Bearer")])
-        if hmac.compare_digest(value, self.token):
+        if self.credentials.identify(value) is not None:
             return None
         failures = self._failures.setdefault(client, collections.deque())
         failures.append(now)

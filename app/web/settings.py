@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import math
 import os
 import secrets
@@ -81,8 +79,9 @@ class Settings:
 
     @property
     def session_value(self) -> str:
-        """The session cookie's value: derived from the token, never the token itself."""
-        return hmac.new(self.token.encode(), b"clearfield-session", hashlib.sha256).hexdigest()
+        """The operator's session cookie: derived from the token, never the token itself."""
+        from app.web.users import OPERATOR, session_cookie
+        return session_cookie(self.token, OPERATOR)
 
     @property
     def dashboard_url(self) -> str:

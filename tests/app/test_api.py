@@ -137,7 +137,7 @@ def test_veto_then_approve_is_409_and_double_approve_is_idempotent(client):
     approvals = [e for e in events if e["kind"] == "approve"]
     assert len(approvals) == 1 and approvals[0]["proposal_id"] == second["id"]
     veto = next(e for e in events if e["kind"] == "veto")
-    assert veto["detail"]["reason"] == "too near" and veto["actor"].startswith("api@")
+    assert veto["detail"]["reason"] == "too near" and veto["actor"] == "operator"
     stored = client.get(f"/api/proposals/{first['id']}", headers=AUTH).json()
     assert stored["status"] == "vetoed" and len(stored["path_px"]) >= 2
 

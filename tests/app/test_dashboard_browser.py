@@ -90,7 +90,7 @@ def test_surgeon_approves_then_aborts(live_server, browser):
     events = [e["kind"] for e in api.get("/api/events").json()]
     assert events.count("approve") == 1 and "abort" in events
     aborted = api.get(f"/api/proposals/{proposal_id}").json()
-    assert aborted["status"] == "aborted" and aborted["decided_by"].startswith("dashboard@")
+    assert aborted["status"] == "aborted" and aborted["decided_by"] == "operator"
     page.wait_for_function("document.querySelectorAll('#events li').length >= 3")
     log = page.text_content("#events")
     assert "approve" in log and "abort" in log

@@ -26,7 +26,7 @@ BOUNDARY = "clearfield-frame"
 @router.websocket("/live")
 async def live(websocket: WebSocket) -> None:
     app = websocket.app
-    refused = check_websocket(websocket, app.state.settings)
+    refused = check_websocket(websocket)
     if refused is not None:
         await websocket.close(code=refused)  # before accept: the handshake gets a 403
         return

@@ -14,7 +14,6 @@ from app.web.api.deps import (
     SettingsDep,
     SupervisorDep,
     Writer,
-    get_settings,
 )
 from app.web.api.schemas import AbortResult, Decided, Health, TrialCreate, TrialCreated, VetoBody
 from app.web.recorder import StoreUnavailable
@@ -51,13 +50,13 @@ def health(supervisor: SupervisorDep) -> Health:
     return Health()
 
 
-@router.post("/session", dependencies=[Writer], tags=["status"])
-def open_session(request: Request, response: Response) -> dict:
+@router.post("/session", tags=["status"])
+def open_session(request: Request, response: Response, who: Actor) -> dict:
     """Trade the bearer token for an HttpOnly, SameSite=Strict session cookie, which the
     dashboard's video feed and live channel (read-only) present instead."""
-    response.set_cookie(COOKIE, get_settings(request).session_value, httponly=True,
+    response.set_cookie(COOKIE, request.app.state.credentials.cookie_for(who), httponly=True,
                         samesite="strict", path="/")
-    return {"ok": True}
+    return {"ok": True, "name": who}
 
 
 @router.get("/state", dependencies=[Reader], tags=["status"])

@@ -16,7 +16,7 @@ import httpx
 import msgspec
 from fastapi import APIRouter, Request, Response, WebSocket, status
 
-from app.web.api.deps import Reader, check_websocket, get_settings
+from app.web.api.deps import Reader, check_websocket
 
 __all__ = ["BLOCKED_MESSAGES", "router"]
 
@@ -60,7 +60,7 @@ async def viser_http(request: Request, path: str = "") -> Response:
 async def viser_socket(websocket: WebSocket) -> None:
     from websockets.asyncio.client import connect
 
-    refusal = check_websocket(websocket, get_settings(websocket))
+    refusal = check_websocket(websocket)
     port = _port(websocket)
     if refusal is not None or not port:
         await websocket.close(code=refusal or status.WS_1011_INTERNAL_ERROR)
