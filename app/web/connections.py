@@ -1,24 +1,49 @@
-"""How uvicorn holds connections for the supervision app: none may sit idle for ever.
+"""How uvicorn holds connections for the supervision app: none may sit idle for ever, and
+the descriptors never run out.
 
 uvicorn closes a keep-alive connection some seconds after a response, but not one that
 never sends a request, nor one that sends half a request and stops (descriptors run out,
 and then abort and health time out). `GuardedH11Protocol` gives every connection
 `header_timeout_s` to deliver a request's headers, from its opening and again after each
-response; a WebSocket, once upgraded, is no longer its business. `server_config` also caps
-the open connections (`limit_concurrency`: uvicorn answers 503 beyond it).
+response; a WebSocket, once upgraded, is no longer its business.
+
+The open connections are capped below the process's descriptor limit (`connection_cap`):
+a connection past the cap makes room by closing the oldest idle one (no request in
+flight), so a flood of idle connections cannot keep an abort out. And the server's log
+says a repeated message a few times, then how many more it held back (`LogLimit`):
+a fault that repeats thousands of times a second does not fill the disk.
 """
 
 from __future__ import annotations
 
 import asyncio
+import logging
+import resource
+import time
 
 from uvicorn import Config
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-__all__ = ["GuardedH11Protocol", "server_config"]
+__all__ = ["GuardedH11Protocol", "LogLimit", "connection_cap", "limit_logs", "server_config"]
 
 HEADER_TIMEOUT_S = 10.0
 MAX_CONNECTIONS = 200
+RESERVED_FDS = 64  # the records, the engine's pipes, the 3D view, files being served
+
+
+def connection_cap(most: int = MAX_CONNECTIONS, reserved: int = RESERVED_FDS) -> int:
+    """How many connections may be open: `most`, or fewer where the descriptor limit
+    (raised to its hard limit first) leaves less than `reserved` besides."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and (hard == resource.RLIM_INFINITY or soft < hard):
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+            soft = hard
+        except (ValueError, OSError):
+            pass
+    if soft == resource.RLIM_INFINITY:
+        return most
+    return max(8, min(most, soft - reserved))
 
 
 class GuardedH11Protocol(H11Protocol):
@@ -29,7 +54,25 @@ class GuardedH11Protocol(H11Protocol):
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
         self._header_timer: asyncio.TimerHandle | None = None
+        self._opened_s = time.monotonic()
         self._arm()
+        # uvicorn answers 503 at limit_concurrency open connections: keep one below it.
+        cap = (self.config.limit_concurrency or 0) - 1
+        if cap > 0 and len(self.connections) > cap:
+            self._make_room(len(self.connections) - cap)
+
+    def _idle(self) -> bool:
+        return (not self.transport.is_closing() and self.transport.get_protocol() is self
+                and (self.cycle is None or self.cycle.response_complete))
+
+    def _make_room(self, count: int) -> None:
+        """Close the `count` oldest idle connections (never this one, never a request in
+        flight): under a flood of idle connections, the newest gets its turn."""
+        idle = sorted((c for c in self.connections if c is not self
+                       and isinstance(c, GuardedH11Protocol) and c._idle()),
+                      key=lambda c: c._opened_s)
+        for connection in idle[:count]:
+            connection.transport.close()
 
     def _arm(self) -> None:
         self._disarm()
@@ -64,9 +107,51 @@ class GuardedH11Protocol(H11Protocol):
         super().connection_lost(exc)
 
 
+class LogLimit(logging.Filter):
+    """Lets each message (by logger and text before formatting) through `burst` times in
+    `window_s`; then counts, and says how many it held back when the window turns."""
+
+    def __init__(self, burst: int = 5, window_s: float = 10.0) -> None:
+        super().__init__()
+        self.burst, self.window_s = burst, window_s
+        self._seen: dict[tuple, list] = {}  # key: [window start, passed, held back]
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        key = (record.name, record.levelno, str(record.msg))
+        now = time.monotonic()
+        entry = self._seen.get(key)
+        if entry is None or now - entry[0] >= self.window_s:
+            held = entry[2] if entry else 0
+            if len(self._seen) > 1000:
+                self._seen.clear()
+            self._seen[key] = [now, 1, 0]
+            if held:
+                record.msg = f"{record.msg} (and {held} more like it held back)"
+            return True
+        if entry[1] < self.burst:
+            entry[1] += 1
+            return True
+        entry[2] += 1
+        return False
+
+
+def limit_logs(limit: LogLimit | None = None) -> LogLimit:
+    """Put one `LogLimit` on every handler the server's loggers write through."""
+    limit = limit or LogLimit()
+    names = ("", "uvicorn", "uvicorn.error", "uvicorn.access", "asyncio", "clearfield")
+    for name in names:
+        for handler in logging.getLogger(name).handlers:
+            if not any(isinstance(f, LogLimit) for f in handler.filters):
+                handler.addFilter(limit)
+    return limit
+
+
 def server_config(app, **options) -> Config:
-    """uvicorn's Config for the app: guarded connections, a connection cap, no access log,
-    no per-message deflate (frames are JPEG already, encoded once for every client)."""
-    return Config(app, http=GuardedH11Protocol, limit_concurrency=MAX_CONNECTIONS,
-                  timeout_keep_alive=5, access_log=False, ws_per_message_deflate=False,
-                  **options)
+    """uvicorn's Config for the app: guarded connections, capped below the descriptor
+    limit, a log that does not flood, no access log, no per-message deflate (frames are
+    JPEG already, encoded once for every client)."""
+    config = Config(app, http=GuardedH11Protocol, limit_concurrency=connection_cap() + 1,
+                    timeout_keep_alive=5, access_log=False, ws_per_message_deflate=False,
+                    **options)
+    limit_logs()  # Config has just set up uvicorn's handlers
+    return config

@@ -6,7 +6,7 @@
 - Bodies are capped (`max_body_bytes`, 64 kB): a larger Content-Length is refused with 413
   at once, and a chunked body is cut off with 413 once it passes the cap.
 - Repeated wrong tokens from one address are refused with 429 for a while, and logged
-  (the address, never the token).
+  (the address, never the token); a valid credential from that address still passes.
 - Every response carries the security headers: a Content-Security-Policy with no inline
   scripts and no framing, nosniff, no referrer.
 """
@@ -19,6 +19,8 @@ import logging
 import time
 
 __all__ = ["Guard", "SECURITY_HEADERS"]
+
+COOKIE = "clearfield_session"  # the dashboard's session cookie (app.web.api.deps)
 
 log = logging.getLogger("clearfield.guard")
 
@@ -81,12 +83,15 @@ class Guard:
 
         client = (scope.get("client") or ("?", 0))[0]
         now = time.monotonic()
-        if self._locked_until.get(client, 0.0) > now:
+        headers = {k.lower(): v for k, v in scope.get("headers", [])}
+        path = scope.get("path", "")
+        # A locked-out address is refused unless the request carries a valid credential:
+        # on loopback every client shares one address, and someone's wrong guesses must
+        # never keep the surgeon's abort out.
+        if self._locked_until.get(client, 0.0) > now and not self._valid(headers):
             await _answer(send_secured, 429, "too many wrong tokens from this address: try "
                           "again later", [(b"retry-after", str(int(self.lockout_s)).encode())])
             return
-        headers = {k.lower(): v for k, v in scope.get("headers", [])}
-        path = scope.get("path", "")
         if scope["method"] in WRITES and path.startswith("/api/"):
             refusal = self._check_token(headers.get(b"authorization"), client, now)
             if refusal is not None:
@@ -130,6 +135,16 @@ class Guard:
             await self.app(scope, receive_body, send_secured)
             return
         await self.app(scope, receive, send_secured)
+
+    def _valid(self, headers: dict) -> bool:
+        scheme, _, value = headers.get(b"authorization", b"").partition(b" ")
+        if scheme.lower() == b"bearer" and self.credentials.identify(value.strip()):
+            return True
+        for part in headers.get(b"cookie", b"").decode("latin-1").split(";"):
+            name, _, cookie = part.strip().partition("=")
+            if name == COOKIE and self.credentials.identify_cookie(cookie):
+                return True
+        return False
 
     def _check_token(self, authorization: bytes | None, client: str, now: float):
         scheme, _, value = (authorization or b"").partition(b" ")

@@ -70,3 +70,20 @@ def test_an_upgraded_websocket_outlives_the_header_deadline(server):
             return True
 
     assert asyncio.run(live())
+
+
+def test_a_repeated_log_message_is_said_a_few_times_then_counted():
+    import logging
+
+    from app.web.connections import LogLimit
+
+    limit = LogLimit(burst=3, window_s=0.2)
+    record = lambda: logging.LogRecord("uvicorn.error", logging.ERROR, __file__, 1,  # noqa: E731
+                                       "accept failed: %s", ("EMFILE",), None)
+    passed = [limit.filter(record()) for _ in range(1000)]
+    assert sum(passed) == 3
+    other = logging.LogRecord("uvicorn.error", logging.ERROR, __file__, 1, "another", (), None)
+    assert limit.filter(other)  # each message has a budget of its own
+    time.sleep(0.25)
+    late = record()
+    assert limit.filter(late) and "997 more like it held back" in late.getMessage()

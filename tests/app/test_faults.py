@@ -10,7 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.app.conftest import AUTH, wait_for
+from tests.app.conftest import AUTH, TOKEN, wait_for
 
 
 def tip(api: httpx.Client) -> np.ndarray:
@@ -233,3 +233,60 @@ def test_an_abort_goes_ahead_of_fifty_readers(live_server):
     assert result["aborted"] is True
     assert round_trip_ms < 500.0, round_trip_ms
     assert 0.0 < result["hold_latency_ms"] <= round_trip_ms
+
+
+@pytest.mark.slow
+def test_a_flood_of_idle_connections_does_not_keep_an_abort_out(tmp_path):
+    """Finding 8: 400 idle connections against a server allowed 256 descriptors. The
+    oldest idle ones make room, so abort and health still answer at once, and the log
+    stays small."""
+    import os
+    import resource
+    import socket
+    import subprocess
+    import sys
+
+    from tests.app.test_serve_cli import free_port
+
+    port = free_port()
+    env = {**os.environ, "CLEARFIELD_TOKEN": TOKEN}
+    log = tmp_path / "server.log"
+    with open(log, "wb") as out:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--viser-port",
+             "0", "--db", str(tmp_path / "records.db"), "--headless", "--no-trial"],
+            stdout=out, stderr=subprocess.STDOUT, env=env, cwd=os.getcwd(),
+            preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (256, 256)))
+    url = f"http://127.0.0.1:{port}"
+    flood: list[socket.socket] = []
+    try:
+        def healthy():
+            try:
+                return httpx.get(f"{url}/api/health").status_code == 200
+            except httpx.TransportError:
+                return False
+        wait_for(healthy, 60, "the server")
+        for _ in range(400):
+            flood.append(socket.create_connection(("127.0.0.1", port)))
+        time.sleep(0.5)
+        asked = time.perf_counter()
+        abort = httpx.post(f"{url}/api/abort", headers=AUTH, timeout=5.0)
+        abort_ms = 1000 * (time.perf_counter() - asked)
+        health = httpx.get(f"{url}/api/health", timeout=5.0)
+        assert abort.status_code == 200 and health.status_code == 200
+        assert abort_ms < 1000.0, abort_ms
+        closed = 0
+        for sock in flood:
+            sock.setblocking(False)
+            try:
+                closed += sock.recv(1) == b""
+            except BlockingIOError:
+                pass
+        assert closed >= 400 - 256  # the server made room rather than running out
+        assert server.poll() is None
+    finally:
+        for sock in flood:
+            sock.close()
+        server.terminate()
+        server.wait(timeout=30)
+    assert log.stat().st_size < 20_000, log.read_text()[-2000:]

@@ -75,8 +75,15 @@ def test_wrong_tokens_are_rate_limited_and_logged_without_the_token(server, capl
                             headers={"Authorization": f"Bearer {wrong}"}).status_code
                  for _ in range(12)]
     assert codes[:10] == [403] * 10 and codes[-1] == 429
-    assert httpx.get(f"{server.url}/api/state", headers=AUTH).status_code == 429  # locked out
+    locked = {"Authorization": f"Bearer {wrong}"}
+    assert httpx.get(f"{server.url}/api/state", headers=locked).status_code == 429
+    assert httpx.get(f"{server.url}/api/state").status_code == 429  # no credential either
     assert caplog.records and not any(wrong in r.getMessage() for r in caplog.records)
+    # On loopback every client shares the address: a valid credential still gets through,
+    # so someone's wrong guesses never keep the surgeon's abort out.
+    assert httpx.post(f"{server.url}/api/abort", headers=AUTH).status_code == 200
+    session = httpx.post(f"{server.url}/api/session", headers=AUTH)
+    assert httpx.get(f"{server.url}/api/state", cookies=session.cookies).status_code == 200
 
 
 def test_api_docs_come_from_this_server(server):

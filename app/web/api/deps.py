@@ -6,6 +6,7 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, WebSocket, status
 
+from app.web.guard import COOKIE
 from app.web.settings import Settings
 from app.web.supervisor import Supervisor
 from app.web.users import Credentials
@@ -13,7 +14,6 @@ from app.web.users import Credentials
 __all__ = ["COOKIE", "Actor", "Reader", "ReaderName", "SettingsDep", "SupervisorDep",
            "Writer", "check_websocket"]
 
-COOKIE = "clearfield_session"
 
 
 def get_settings(request: Request) -> Settings:
