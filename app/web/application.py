@@ -6,14 +6,16 @@ import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI, HTTPException, Request
+from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from app.web.api import live, routes, viser_proxy
 from app.web.api.deps import Reader
+from app.web.api.schemas import ConfigView
 from app.web.engine import EngineError
 from app.web.frames import FrameHub
 from app.web.guard import Guard
@@ -26,6 +28,23 @@ from core.autonomy import MODES
 __all__ = ["STATIC_DIR", "create_app"]
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
+API_DESCRIPTION = """Approve or veto each suction trajectory before the arm moves; abort at
+any time.
+
+**Credentials.** Every endpoint but `/api/health` and the dashboard's files needs a token,
+as `Authorization: Bearer <token>`: the server's own (acting as `operator`) or a person's
+own (`clearfield users add NAME`), under whose name their decisions are recorded. Reads
+also take the dashboard's session cookie (`POST /api/session`).
+
+**Errors** all have one shape, `ErrorBody`: `{"detail": "what went wrong"}`, and for a
+422 also `errors`, the invalid fields.
+
+**Streams.** `GET /api/video.mjpg` is MJPEG that does not end. `/api/live` (a WebSocket,
+so not listed below) sends the state as JSON text messages, `{"type": "state", "state":
+<StateView>}`, about ten a second and at once after each decision, and binary frame
+packets, one more after each text message `ack` from the client (a slow client skips
+frames). It takes the bearer header or the session cookie, and refuses a foreign Origin.
+"""
 log = logging.getLogger("clearfield.server")
 
 
@@ -58,10 +77,9 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
         credentials.stop()
 
     app = FastAPI(title="ClearField supervision", lifespan=lifespan, docs_url=None,
+                  generate_unique_id_function=lambda route: route.name,  # operationId
                   openapi_url=None,
-                  description="Approve or veto each suction trajectory before the arm "
-                              "moves; abort at any time. Every endpoint but /api/health "
-                              "and the dashboard's files needs the access token.")
+                  description=API_DESCRIPTION)
     app.state.settings, app.state.supervisor, app.state.hub = settings, supervisor, hub
     app.state.viser_port, app.state.credentials = viser_port, credentials
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.hosts)
@@ -79,7 +97,8 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
     app.include_router(live.router)
     app.include_router(viser_proxy.router)
 
-    @app.get("/api/config", dependencies=[Reader], tags=["status"])
+    @app.get("/api/config", response_model=ConfigView, dependencies=[Reader], tags=["status"],
+             responses=routes.answers(*routes.READ))
     def config() -> dict:
         """What the dashboard needs to know: the 3D view's address, the valid choices."""
         from sim.scenes import get_scene
@@ -118,12 +137,27 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
         return JSONResponse(status_code=503, content={
             "detail": f"{error}: start a new trial (POST /api/trials) to go on"})
 
-    @app.exception_handler(HTTPException)
-    async def http_error(request: Request, error: HTTPException) -> JSONResponse:
+    @app.exception_handler(StarletteHTTPException)  # the routing's own 404 and 405 too
+    async def http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
+        headers = error.headers
+        if error.status_code == 405:  # Allow: every route's methods on this path, not one's
+            headers = {**(headers or {}), "Allow": ", ".join(_allowed(app, request.url.path))}
         return JSONResponse(status_code=error.status_code, content={"detail": error.detail},
-                            headers=error.headers)
+                            headers=headers)
 
     return app
+
+
+def _allowed(app: FastAPI, path: str) -> list[str]:
+    """The methods some route serves on `path` (each route asked as the router would)."""
+    from starlette.routing import Match
+
+    def serves(method: str) -> bool:
+        scope = {"type": "http", "path": path, "method": method, "root_path": "",
+                 "headers": [], "query_string": b""}
+        return any(route.matches(scope)[0] is Match.FULL for route in app.router.routes)
+
+    return [m for m in ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE") if serves(m)]
 
 
 def _plain(errors: list, most: int = 10, chars: int = 80) -> list:

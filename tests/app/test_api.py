@@ -94,7 +94,7 @@ def test_unknown_ids_are_404(client):
 
 @pytest.mark.parametrize("body, named", [
     ({**TRIAL, "scene": "moon"}, "cavity"),
-    ({**TRIAL, "injection": "middle"}, "top-left, top-right, bottom-left, bottom-right"),
+    ({**TRIAL, "injection": "middle"}, "'bottom-left' or 'bottom-right'"),
     ({**TRIAL, "mode": "fast"}, "mode"),
     ({**TRIAL, "seed": "seven"}, "seed"),
     ({**TRIAL, "colour": "red"}, "colour"),

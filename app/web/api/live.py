@@ -14,6 +14,7 @@ from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import StreamingResponse
 
 from app.web.api.deps import Reader, SupervisorDep, check_websocket
+from app.web.api.routes import READ, answers
 
 __all__ = ["router"]
 
@@ -81,9 +82,16 @@ async def live(websocket: WebSocket) -> None:
 
 
 @router.get("/video.mjpg", dependencies=[Reader], tags=["live"],
-            response_class=StreamingResponse)
+            response_class=StreamingResponse, responses={
+                200: {"description": "a stream that does not end: one JPEG part per new "
+                      "frame, the newest each time (a slow reader skips frames)",
+                      "content": {f"multipart/x-mixed-replace; boundary={BOUNDARY}": {
+                          "schema": {"type": "string", "format": "binary"}}}},
+                **answers(*READ)})
 async def video(request: Request, supervisor: SupervisorDep) -> StreamingResponse:
-    """The endoscope feed as MJPEG (multipart/x-mixed-replace), newest frame each time."""
+    """The endoscope feed as MJPEG (multipart/x-mixed-replace), newest frame each time.
+    A stream: it ends only when the client goes away. (The live channel, /api/live, is a
+    WebSocket and so not in this spec: see the API's description.)"""
     hub = request.app.state.hub
 
     async def frames():

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from contextlib import contextmanager
+from typing import Annotated
 
 import anyio
-from fastapi import APIRouter, HTTPException, Request, Response, status
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 
 from app.web.api.deps import (
     COOKIE,
@@ -15,12 +16,48 @@ from app.web.api.deps import (
     SupervisorDep,
     Writer,
 )
-from app.web.api.schemas import AbortResult, Decided, Health, TrialCreate, TrialCreated, VetoBody
+from app.web.api.schemas import (
+    AbortResult,
+    Decided,
+    ErrorBody,
+    EventView,
+    Health,
+    ProposalView,
+    SessionOpened,
+    StateView,
+    TrialCreate,
+    TrialCreated,
+    TrialView,
+    VetoBody,
+)
 from app.web.recorder import StoreUnavailable
 from app.web.session import TrialRequest, TrialRequestError
 from app.web.workflow import Conflict, NotFound
 
-__all__ = ["router"]
+__all__ = ["answers", "router"]
+
+_MEANING = {
+    400: "the request is malformed (a Content-Length that is not a number)",
+    401: "no access token: send 'Authorization: Bearer <token>'",
+    403: "the access token (or session cookie) is not valid, or the server refuses this",
+    404: "no such trial or proposal",
+    409: "the proposal is closed, or executing: the decision cannot apply",
+    413: "the body is larger than 64 kB",
+    422: "the request's fields are invalid; `errors` lists them",
+    429: "too many wrong tokens from this address; try again after Retry-After seconds",
+    503: "the engine (the loop) is not running, or the records cannot take the decision "
+         "(so it did not act); `detail` says which",
+}
+
+
+def answers(*codes: int) -> dict:
+    """The error answers a route can give, for the spec: all with ErrorBody's shape."""
+    return {code: {"model": ErrorBody, "description": _MEANING[code]} for code in codes}
+
+
+# Every route behind the token, and every request the outer wall reads (app.web.guard).
+READ = (400, 401, 403, 413, 429)
+WRITE = (*READ, 422)
 
 router = APIRouter(prefix="/api")
 
@@ -41,8 +78,7 @@ def _refusals():
 
 
 @router.get("/health", response_model=Health, tags=["status"],
-            responses={503: {"description": "the engine (the loop) is not running; detail "
-                                            "says why"}})
+            responses=answers(400, 413, 429, 503))
 def health(supervisor: SupervisorDep) -> Health:
     problem = supervisor.health()
     if problem is not None:
@@ -50,29 +86,34 @@ def health(supervisor: SupervisorDep) -> Health:
     return Health()
 
 
-@router.post("/session", tags=["status"])
-def open_session(request: Request, response: Response, who: Actor) -> dict:
+@router.post("/session", response_model=SessionOpened, tags=["status"],
+             responses=answers(*READ))
+def open_session(request: Request, response: Response, who: Actor) -> SessionOpened:
     """Trade the bearer token for an HttpOnly, SameSite=Strict session cookie, which the
     dashboard's video feed and live channel (read-only) present instead."""
     response.set_cookie(COOKIE, request.app.state.credentials.cookie_for(who), httponly=True,
                         samesite="strict", path="/")
-    return {"ok": True, "name": who}
+    return SessionOpened(name=who)
 
 
-@router.get("/state", dependencies=[Reader], tags=["status"])
+@router.get("/state", response_model=StateView, dependencies=[Reader], tags=["status"],
+            responses=answers(*READ, 503))
 def state(supervisor: SupervisorDep) -> dict:
     """The phase, the open proposal, the arm and the live figures."""
     return supervisor.state()
 
 
-@router.get("/events", dependencies=[Reader], tags=["status"])
-def events(supervisor: SupervisorDep, after: int = 0, limit: int = 500) -> list[dict]:
-    """The audit log, newest last."""
-    return supervisor.events(after=after, limit=max(1, min(limit, 5000)))
+@router.get("/events", response_model=list[EventView], dependencies=[Reader],
+            tags=["status"], responses=answers(*READ, 422, 503))
+def events(supervisor: SupervisorDep, after: Annotated[int, Query(ge=0, le=2**63 - 1)] = 0,
+           limit: Annotated[int, Query(ge=1, le=5000)] = 500) -> list[dict]:
+    """The audit log after sequence number `after`: the newest `limit` events, oldest
+    first."""
+    return supervisor.events(after=after, limit=limit)
 
 
 @router.post("/trials", status_code=status.HTTP_201_CREATED, response_model=TrialCreated,
-             dependencies=[Writer], tags=["trials"])
+             dependencies=[Writer], tags=["trials"], responses=answers(*WRITE, 503))
 def create_trial(body: TrialCreate, supervisor: SupervisorDep,
                  settings: SettingsDep) -> TrialCreated:
     """Start a trial; it replaces the running one."""
@@ -87,8 +128,10 @@ def create_trial(body: TrialCreate, supervisor: SupervisorDep,
         raise HTTPException(422, str(error)) from None
 
 
-@router.get("/trials", dependencies=[Reader], tags=["trials"])
+@router.get("/trials", response_model=list[TrialView], dependencies=[Reader],
+            tags=["trials"], responses=answers(*READ, 503))
 def list_trials(supervisor: SupervisorDep) -> list[dict]:
+    """Every trial in the records, this run's and earlier ones', oldest first."""
     return supervisor.trials()
 
 
@@ -98,44 +141,56 @@ def _or_404(found: dict | None, what: str) -> dict:
     return found
 
 
-@router.get("/trials/{trial_id}", dependencies=[Reader], tags=["trials"])
+@router.get("/trials/{trial_id}", response_model=TrialView, dependencies=[Reader],
+            tags=["trials"], responses=answers(*READ, 404, 422, 503))
 def get_trial(trial_id: str, supervisor: SupervisorDep) -> dict:
     return _or_404(supervisor.trial_status(trial_id), f"no trial {trial_id!r}")
 
 
-@router.get("/proposals/current", dependencies=[Reader], tags=["proposals"])
+_DECIDE = {"parameters": {"proposal_id": "$response.body#/id"}}
+
+
+@router.get("/proposals/current", response_model=ProposalView, dependencies=[Reader],
+            tags=["proposals"], responses={
+                200: {"description": "the open proposal", "links": {
+                    "Approve": {"operationId": "approve", **_DECIDE},
+                    "Veto": {"operationId": "veto", **_DECIDE},
+                    "Read": {"operationId": "get_proposal", **_DECIDE}}},
+                **answers(*READ, 404, 503)})
 def current_proposal(supervisor: SupervisorDep) -> dict:
     return _or_404(supervisor.current_proposal(), "no proposal is open")
 
 
-@router.get("/proposals/{proposal_id}", dependencies=[Reader], tags=["proposals"])
+@router.get("/proposals/{proposal_id}", response_model=ProposalView, dependencies=[Reader],
+            tags=["proposals"], responses=answers(*READ, 404, 422, 503))
 def get_proposal(proposal_id: str, supervisor: SupervisorDep) -> dict:
     return _or_404(supervisor.proposal(proposal_id), f"no proposal {proposal_id!r}")
 
 
-@router.post("/proposals/{proposal_id}/approve", response_model=Decided,
-             dependencies=[Writer], tags=["proposals"])
+@router.post("/proposals/{proposal_id}/approve", response_model=Decided, tags=["proposals"],
+             responses=answers(*WRITE, 404, 409, 503))
 def approve(proposal_id: str, supervisor: SupervisorDep, who: Actor) -> Decided:
     """Execute exactly this proposal. Approving the executing one again changes nothing."""
     with _refusals():
         record, changed = supervisor.approve(proposal_id, who)
-    return Decided(id=record.id, status=str(record.status), changed=changed)
+    return Decided(id=record.id, status=record.status, changed=changed)
 
 
-@router.post("/proposals/{proposal_id}/veto", response_model=Decided, dependencies=[Writer],
-             tags=["proposals"])
+@router.post("/proposals/{proposal_id}/veto", response_model=Decided, tags=["proposals"],
+             responses=answers(*WRITE, 404, 409, 503))
 def veto(proposal_id: str, supervisor: SupervisorDep, who: Actor,
          body: VetoBody | None = None) -> Decided:
     with _refusals():
         record = supervisor.veto(proposal_id, who, body.reason if body else None)
-    return Decided(id=record.id, status=str(record.status), changed=True)
+    return Decided(id=record.id, status=record.status, changed=True)
 
 
 # Aborts have threads of their own: they never wait for a worker that reads are holding.
 _ABORT_THREADS = anyio.CapacityLimiter(4)
 
 
-@router.post("/abort", response_model=AbortResult, dependencies=[Writer], tags=["control"])
+@router.post("/abort", response_model=AbortResult, tags=["control"],
+             responses=answers(*READ, 503))
 async def abort(request: Request, supervisor: SupervisorDep, who: Actor) -> AbortResult:
     """Hold the arm now; a harmless no-op when nothing is executing. `hold_latency_ms` is
     measured from the request's arrival at the server."""

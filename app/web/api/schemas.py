@@ -7,13 +7,14 @@ simulator litres), so the figure and metric tables are open, and so are the mode
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
-from app.web.session import TrialRequest
+from app.web.session import TRIAL_SCENES, TrialRequest
 from app.web.workflow import ProposalStatus
 from core.autonomy import Mode, Phase
+from sim.scenes import get_scene
 
 __all__ = ["AbortResult", "ArmView", "Decided", "ErrorBody", "EventView", "FieldError",
            "Health", "ProposalSummary", "ProposalView", "RecordsView", "SessionOpened",
@@ -21,6 +22,17 @@ __all__ = ["AbortResult", "ArmView", "Decided", "ErrorBody", "EventView", "Field
            "ConfigView"]
 
 Scalar = float | int | bool | str | None
+SCENES = tuple(TRIAL_SCENES)
+INJECTIONS = tuple(dict.fromkeys(i for scene in SCENES for i in get_scene(scene).injections))
+
+
+def _whole(value):
+    """A number with nothing after the point is an integer (as JSON Schema has it): 5.0 is
+    5; "5" and true are still refused (the model is strict)."""
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+Whole = Annotated[int, BeforeValidator(_whole)]
 TrialStatus = Literal["running", "done", "aborted", "failed"]
 
 
@@ -54,10 +66,11 @@ class TrialCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    scene: str = Field(TrialRequest.scene,
-                       description="the scene; GET /api/config lists the valid ones")
-    injection: str = Field(TrialRequest.injection, description="where the blood comes from")
-    seed: int = Field(TrialRequest.seed, ge=0, le=2**31 - 1)
+    scene: Literal[SCENES] = Field(TrialRequest.scene, description="the simulated scene")
+    injection: Literal[INJECTIONS] = Field(TrialRequest.injection, description="where the "
+                                           "blood comes from; GET /api/config lists each "
+                                           "scene's own")
+    seed: Whole = Field(TrialRequest.seed, ge=0, le=2**31 - 1)
     mode: Mode = Field(TrialRequest.mode,
                        description="paper: one trajectory; closed-loop: keep going")
     auto_approve: bool = Field(TrialRequest.auto_approve, description="approve every proposal "
