@@ -11,6 +11,11 @@ flow_epe - end-point error of every flow backend: held-out generated triplets, t
          simulated field, the four FlyingChairs pairs in ../shared/flow-samples/.
 serve  - the supervision app under load: 10 dashboard clients (one slow) and a browser;
          control-loop lateness, frames/s and latency per client, proposal-to-browser time.
+faults - issue 12's fault figures: aborts with the store locked and under 50 readers, a
+         killed engine, oversized bodies, an idle-connection flood, bad databases,
+         schemathesis.
+soak   - 10 minutes of real-time closed-loop trials under 10 dashboard clients; memory
+         and latency in the first and the last minute.
 suction_diagnosis - paper-mode trials with one change at a time (not part of all).
 Results also go to bench-out/<name>.json.
 """
@@ -22,7 +27,18 @@ import json
 import sys
 from pathlib import Path
 
-from bench import ablation, detect, flow_epe, serve, sim, speed, suction, suction_diagnosis
+from bench import (
+    ablation,
+    detect,
+    faults,
+    flow_epe,
+    serve,
+    sim,
+    soak,
+    speed,
+    suction,
+    suction_diagnosis,
+)
 from bench.machine import describe
 
 
@@ -31,15 +47,14 @@ def main() -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("which", nargs="?", default="all",
                         choices=("speed", "sim", "detect", "ablation", "flow_epe", "suction",
-                                 "serve",
-                                 "suction_diagnosis", "all"))
+                                 "serve", "faults", "soak", "suction_diagnosis", "all"))
     parser.add_argument("--out", type=Path, default=Path("bench-out"))
     args = parser.parse_args()
     print(f"machine: {describe()}\n")
     args.out.mkdir(parents=True, exist_ok=True)
     for name, module in (("speed", speed), ("sim", sim), ("detect", detect),
                          ("ablation", ablation), ("flow_epe", flow_epe), ("suction", suction),
-                         ("serve", serve)):
+                         ("serve", serve), ("faults", faults), ("soak", soak)):
         if args.which in (name, "all"):
             results = module.run(args.out)
             (args.out / f"{name}.json").write_text(json.dumps(results, indent=1))

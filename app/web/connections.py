@@ -7,7 +7,8 @@ and then abort and health time out). `GuardedH11Protocol` gives every connection
 `header_timeout_s` to deliver a request's headers, from its opening and again after each
 response; a WebSocket, once upgraded, is no longer its business.
 
-The open connections are capped below the process's descriptor limit (`connection_cap`):
+The open connections, and the listen backlog that asyncio accepts in one go, are kept
+within the process's descriptor limit (`connection_cap`):
 a connection past the cap makes room by closing the oldest idle one (no request in
 flight), so a flood of idle connections cannot keep an abort out. And the server's log
 says a repeated message a few times, then how many more it held back (`LogLimit`):
@@ -24,16 +25,18 @@ import time
 from uvicorn import Config
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-__all__ = ["GuardedH11Protocol", "LogLimit", "connection_cap", "limit_logs", "server_config"]
+__all__ = ["GuardedH11Protocol", "LogLimit", "connection_cap", "descriptor_budget",
+           "limit_logs", "server_config"]
 
 HEADER_TIMEOUT_S = 10.0
 MAX_CONNECTIONS = 200
+MAX_BACKLOG = 2048  # uvicorn's default
 RESERVED_FDS = 64  # the records, the engine's pipes, the 3D view, files being served
 
 
-def connection_cap(most: int = MAX_CONNECTIONS, reserved: int = RESERVED_FDS) -> int:
-    """How many connections may be open: `most`, or fewer where the descriptor limit
-    (raised to its hard limit first) leaves less than `reserved` besides."""
+def descriptor_budget(reserved: int = RESERVED_FDS) -> int | None:
+    """The descriptors connections may use: the limit (raised to its hard limit first) less
+    `reserved`; None when there is no limit."""
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     if soft != resource.RLIM_INFINITY and (hard == resource.RLIM_INFINITY or soft < hard):
         try:
@@ -41,9 +44,19 @@ def connection_cap(most: int = MAX_CONNECTIONS, reserved: int = RESERVED_FDS) ->
             soft = hard
         except (ValueError, OSError):
             pass
-    if soft == resource.RLIM_INFINITY:
-        return most
-    return max(8, min(most, soft - reserved))
+    return None if soft == resource.RLIM_INFINITY else max(16, soft - reserved)
+
+
+def connection_cap(most: int = MAX_CONNECTIONS, most_backlog: int = MAX_BACKLOG
+                   ) -> tuple[int, int]:
+    """(open connections, listen backlog) within the descriptor budget. asyncio accepts up
+    to a backlog's worth of connections at once before any of them can make room, so the
+    cap and the backlog share the budget: the cap at most three quarters of it."""
+    budget = descriptor_budget()
+    if budget is None:
+        return most, most_backlog
+    cap = max(8, min(most, budget * 3 // 4))
+    return cap, max(8, min(most_backlog, budget - cap))
 
 
 class GuardedH11Protocol(H11Protocol):
@@ -150,7 +163,8 @@ def server_config(app, **options) -> Config:
     """uvicorn's Config for the app: guarded connections, capped below the descriptor
     limit, a log that does not flood, no access log, no per-message deflate (frames are
     JPEG already, encoded once for every client)."""
-    config = Config(app, http=GuardedH11Protocol, limit_concurrency=connection_cap() + 1,
+    cap, backlog = connection_cap()
+    config = Config(app, http=GuardedH11Protocol, limit_concurrency=cap + 1, backlog=backlog,
                     timeout_keep_alive=5, access_log=False, ws_per_message_deflate=False,
                     **options)
     limit_logs()  # Config has just set up uvicorn's handlers

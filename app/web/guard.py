@@ -169,8 +169,11 @@ class Guard:
 
 
 async def _answer(send, status: int, detail: str, headers=()) -> None:
+    """Refuse before the body is read, and close the connection: the rest of a body sent
+    after the refusal is not read."""
     body = json.dumps({"detail": detail}).encode()
     await send({"type": "http.response.start", "status": status,
                 "headers": [(b"content-type", b"application/json"),
-                            (b"content-length", str(len(body)).encode()), *headers]})
+                            (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close"), *headers]})
     await send({"type": "http.response.body", "body": body})

@@ -274,7 +274,7 @@ def test_a_flood_of_idle_connections_does_not_keep_an_abort_out(tmp_path):
         abort_ms = 1000 * (time.perf_counter() - asked)
         health = httpx.get(f"{url}/api/health", timeout=5.0)
         assert abort.status_code == 200 and health.status_code == 200
-        assert abort_ms < 1000.0, abort_ms
+        assert abort_ms < 500.0, abort_ms  # 46 ms measured here
         closed = 0
         for sock in flood:
             sock.setblocking(False)
