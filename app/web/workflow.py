@@ -196,9 +196,11 @@ class Workflow:
         if self.current is not None and self.current.status is ProposalStatus.OPEN:
             events += self._close(self.current, ProposalStatus.EXPIRED, now_s, "the trial ended")
         elif self.current is not None and self.current.status is ProposalStatus.EXECUTING:
-            self.current.status = ProposalStatus.EXECUTED
-            self.current.reason = "the trial ended during its execution"
-            events.append(Event("executed", now_s, self.current.id,
+            # Cut off before its end (the trial's time ran out, a new trial replaced it, the
+            # server stopped): not executed.
+            self.current.status = ProposalStatus.INTERRUPTED
+            self.current.reason = f"the trial ended during its execution ({reason})"
+            events.append(Event("interrupted", now_s, self.current.id,
                                 detail={"reason": self.current.reason}))
         self.current = None
         if self.phase is not Phase.DONE:

@@ -191,9 +191,12 @@ def test_bad_parameters():
         Workflow("t", cooldown_s=-1)
 
 
-def test_finish_during_execution_marks_it_executed():
+def test_finish_during_execution_marks_it_interrupted():
+    """Cut off by the trial's end (its time, a new trial, the server stopping), an
+    execution did not run to its end: interrupted, with the reason."""
     wf, pid = opened()
     wf.approve(pid, 2.0, "s")
-    events = wf.finish(3.0, "field clear")
-    assert [e.kind for e in events] == ["executed", "done"]
-    assert wf.proposals[pid].status is ProposalStatus.EXECUTED
+    events = wf.finish(3.0, "replaced by trial t2")
+    assert [e.kind for e in events] == ["interrupted", "done"]
+    assert wf.proposals[pid].status is ProposalStatus.INTERRUPTED
+    assert "replaced by trial t2" in wf.proposals[pid].reason
