@@ -151,6 +151,7 @@ def run(out_dir: Path, seconds: float = SECONDS, clients: int = 10) -> dict:
             server.terminate()
             server.wait(timeout=30)
         log_bytes = Path(f"{tmp}/server.log").stat().st_size
+        log_tail = Path(f"{tmp}/server.log").read_text(errors="replace")[-3000:]
     end_t = max((s["t"] for s in samples), default=0.0)
 
     def window(kind: str, first: bool) -> list[float]:
@@ -165,8 +166,10 @@ def run(out_dir: Path, seconds: float = SECONDS, clients: int = 10) -> dict:
                          "end_p99": _p99(window(kind, False)),
                          "n": sum(s["kind"] == kind for s in samples)}
     frames = [c["fps"] for c in clients_report["clients"] if c["delay_s"] == 0]
-    result = {"seconds": seconds, "clients_n": clients, "trials": trials,
-              "figures": figures, "failures": failures, "server_log_bytes": log_bytes,
+    memory = [[round(s["t"], 1), s["kind"], round(s["value"], 1)] for s in samples
+              if s["kind"].endswith("_mb")]
+    result = {"seconds": seconds, "clients_n": clients, "trials": trials, "memory": memory,
+              "figures": figures, "failures": failures, "server_log_bytes": log_bytes, "server_log_tail": log_tail,
               "client_fps_min": min(frames, default=float("nan")),
               "client_latency_ms_p99": _p99([v for c in clients_report["clients"]
                                              for v in c["latency_ms"]])}
