@@ -4,7 +4,10 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO   := demo-out
 
-.PHONY: demo demo-detect test bench lint docs clean
+.PHONY: demo demo-detect test bench lint docs clean ros
+
+# ROS 1 from Debian (for `clearfield sim ros`, `robot check`, the tests in tests/ros/).
+ROS_PACKAGES := ros-core python3-rospy python3-genpy python3-genmsg python3-std-msgs python3-geometry-msgs python3-sensor-msgs ros-std-msgs ros-geometry-msgs ros-sensor-msgs
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -36,6 +39,12 @@ docs: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+
+ros:
+	@command -v roscore >/dev/null 2>&1 && test -d /usr/lib/python3/dist-packages/rospy \
+		|| { SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); $$SUDO apt-get update -qq && \
+		     DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $(ROS_PACKAGES); }
+	@echo "ROS 1: $$(command -v roscore); the venv finds rospy in /usr/lib/python3/dist-packages by itself"
 
 clean:
 	rm -rf $(VENV) $(DEMO) .pytest_cache test-out site clearfield.db*

@@ -14,6 +14,7 @@ from app.io.overlay import draw_overlay
 from app.io.progress import Progress
 from app.io.video import InputError, VideoSource, VideoWriter
 from app.lab.evaluation import METHODS, score_stream
+from app.ros.ral import RosUnavailable
 from core import FrameResult, Pipeline, PipelineConfig
 from core.flow import FLOW_BACKENDS
 from core.pipeline import OBSERVATIONS
@@ -263,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     export.set_defaults(func=cmd_sim_export)
     scenes = sim_commands.add_parser("scenes", help="list the simulated scenes")
     scenes.set_defaults(func=cmd_sim_scenes)
+    from app.ros.sim_node import add_parser as add_sim_ros
+    add_sim_ros(sim_commands)
     bench = commands.add_parser("bench", help="benchmarks")
     bench_commands = bench.add_subparsers(dest="bench_command", required=True)
     bench_detect = bench_commands.add_parser(
@@ -299,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench_suction.set_defaults(func=cmd_bench_suction)
     from app.web.serve import add_parser as add_serve
     add_serve(commands)
+    from app.ros.check import add_parser as add_robot
+    add_robot(commands)
     from app.web.users import add_parser as add_users
     add_users(commands)
     from app.lab.train import add_parser as add_train
@@ -310,7 +315,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (InputError, ValueError, OSError) as exc:
+    except (InputError, ValueError, OSError, RosUnavailable) as exc:
         print(f"clearfield: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

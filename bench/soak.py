@@ -169,7 +169,8 @@ def run(out_dir: Path, seconds: float = SECONDS, clients: int = 10) -> dict:
     memory = [[round(s["t"], 1), s["kind"], round(s["value"], 1)] for s in samples
               if s["kind"].endswith("_mb")]
     result = {"seconds": seconds, "clients_n": clients, "trials": trials, "memory": memory,
-              "figures": figures, "failures": failures, "server_log_bytes": log_bytes, "server_log_tail": log_tail,
+              "figures": figures, "failures": failures, "server_log_bytes": log_bytes,
+              "server_log_tail": log_tail,
               "client_fps_min": min(frames, default=float("nan")),
               "client_latency_ms_p99": _p99([v for c in clients_report["clients"]
                                              for v in c["latency_ms"]])}

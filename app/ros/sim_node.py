@@ -1,0 +1,289 @@
+"""`clearfield sim ros`: the simulated cavity in real time, as the hardware would appear.
+
+- the PSM under `/<arm>/` with the dVRK console's CRTK topics: `operating_state` (10 Hz and
+  at each change), `measured_cp`, `setpoint_cp`, `measured_js` (100 Hz); it takes
+  `state_command` (enable, disable, home, unhome, pause, resume), `servo_cp`, `move_cp`
+  (busy until there) and `hold`; an unreachable goal puts it in FAULT;
+- the stereo endoscope on `/<camera>/left|right/image_raw` (bgr8) and `camera_info`, 30 Hz;
+- the suction valve on `/<arm>/suction` (std_msgs/Bool): the tip drinks only while open;
+- the ground truth on `/clearfield_sim/ground_truth` (std_msgs/String, JSON with
+  `injected_ml`, `removed_ml`, `remaining_ml`, `time_s`, `max_penetration_mm`), about
+  10 Hz, for tests and benchmarks only: the app never reads it.
+
+Commands arrive on rospy's threads and are applied by the simulation's own thread, in
+order, between two 10 ms steps (PyBullet is not thread-safe).
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import threading
+import time
+
+import numpy as np
+
+from core.kinematics import IKError
+
+__all__ = ["SimRosNode", "add_parser"]
+
+TICK_S = 0.01
+STATE_PERIOD_S = 0.1
+TRUTH_PERIOD_S = 0.1
+
+
+class SimRosNode:
+    """The simulated set-up on ROS; `run()` steps it in real time until stopped.
+
+    Args:
+        ral: the ROS layer (app.ros.ral.Ral).
+        scene, injection, seed, width, height: the simulated field and endoscope.
+        arm_namespace, camera_namespace: where the PSM and the endoscope appear.
+        bleed_after_s: the bleed starts this long after start-up.
+    """
+
+    def __init__(self, ral, scene: str = "cavity", injection: str = "top-left", seed: int = 0,
+                 width: int = 320, height: int = 240, arm_namespace: str = "PSM1",
+                 camera_namespace: str = "endoscope", bleed_after_s: float = 3.0) -> None:
+        from geometry_msgs.msg import PoseStamped
+        from sensor_msgs.msg import CameraInfo, Image, JointState
+        from std_msgs.msg import Bool, Empty, String
+
+        from app.ros.msgs import crtk_msgs
+        from sim.field import SurgicalField
+        from sim.trial import TrialConfig
+        from sim.world import SimWorld
+
+        config = TrialConfig(scene=scene, injection=injection, seed=seed)
+        self.field = SurgicalField(scene, injection, seed=seed, width=width, height=height,
+                                   injection_ml=config.injected_ml,
+                                   injection_rate_ml_s=config.injection_rate_ml_s)
+        self.world = SimWorld(self.field, config.rcm_world_mm, depth="exact",
+                              suction_radius_mm=config.suction_radius_mm,
+                              suction_rate_ml_s=config.suction_rate_ml_s)
+        self.world.place_tip(config.start_world_mm)
+        self.psm = self.world.psm
+        # As a real arm: powered off and not homed at start-up; homing brings the tip to
+        # the trial's start, over the middle of the cavity.
+        self.psm.home_q = self.psm.setpoint_js().copy()
+        self.psm.disable()
+        self.ral, self.bleed_after_s = ral, bleed_after_s
+        self.arm_ns, self.camera_ns = f"/{arm_namespace.strip('/')}", \
+            f"/{camera_namespace.strip('/')}"
+        msgs = crtk_msgs()
+        self._msgs, self._PoseStamped, self._JointState = msgs, PoseStamped, JointState
+        self._Image, self._CameraInfo, self._String = Image, CameraInfo, String
+        self._commands: collections.deque = collections.deque()
+        self._stop = threading.Event()
+        self.removed_ml = 0.0
+        self.fault_reason: str | None = None
+        self.ticks = 0
+        self.lag_s = 0.0  # how far the simulation fell behind real time
+
+        a, c = self.arm_ns, self.camera_ns
+        self.pub = {
+            "operating_state": ral.publisher(f"{a}/operating_state", msgs.OperatingState),
+            "measured_cp": ral.publisher(f"{a}/measured_cp", PoseStamped, queue_size=2),
+            "setpoint_cp": ral.publisher(f"{a}/setpoint_cp", PoseStamped, queue_size=2),
+            "measured_js": ral.publisher(f"{a}/measured_js", JointState, queue_size=2),
+            "left": ral.publisher(f"{c}/left/image_raw", Image, queue_size=2),
+            "right": ral.publisher(f"{c}/right/image_raw", Image, queue_size=2),
+            "left_info": ral.publisher(f"{c}/left/camera_info", CameraInfo, queue_size=2),
+            "right_info": ral.publisher(f"{c}/right/camera_info", CameraInfo, queue_size=2),
+            "truth": ral.publisher("/clearfield_sim/ground_truth", String, queue_size=2),
+        }
+        ral.subscriber(f"{a}/state_command", msgs.StringStamped,
+                       lambda m: self._commands.append(("state", m.string)))
+        ral.subscriber(f"{a}/servo_cp", PoseStamped,
+                       lambda m: self._commands.append(("servo_cp", _position(m))))
+        ral.subscriber(f"{a}/move_cp", PoseStamped,
+                       lambda m: self._commands.append(("move_cp", _position(m))))
+        ral.subscriber(f"{a}/hold", Empty, lambda m: self._commands.append(("hold", None)))
+        ral.subscriber(f"{a}/suction", Bool,
+                       lambda m: self._commands.append(("valve", bool(m.data))))
+
+    # -- commands (the simulation's thread) -------------------------------------------------
+    def _apply(self, kind: str, value) -> None:
+        psm = self.psm
+        try:
+            if kind == "state":
+                if value == "enable":
+                    psm.enable()
+                elif value == "disable":
+                    psm.disable()
+                elif value == "home":
+                    psm.home()
+                elif value == "unhome":
+                    psm._is_homed = False
+                elif value in ("pause", "resume"):
+                    pass  # nothing runs that a pause would suspend
+            elif kind == "servo_cp":
+                psm.servo_cp(value)
+            elif kind == "move_cp":
+                psm.move_cp(value)
+            elif kind == "hold":
+                psm.hold()
+            elif kind == "valve":
+                self.world.valve.set_open(value)
+        except IKError as error:
+            self.fault_reason = f"{kind} to an unreachable goal: {error}"
+            psm.fault(self.fault_reason)
+        except ValueError:
+            pass  # refused (not ENABLED and homed): the dVRK ignores it too
+        self._state_due = True
+
+    # -- publishing -------------------------------------------------------------------------
+    def _stamped_pose(self, T: np.ndarray, stamp):
+        from app.ros.crtk import matrix_to_pose
+
+        message = self._PoseStamped()
+        message.header.stamp, message.header.frame_id = stamp, f"{self.arm_ns[1:]}_base"
+        matrix_to_pose(T, message.pose)
+        return message
+
+    def _publish_arm(self, stamp) -> None:
+        psm = self.psm
+        self.pub["measured_cp"].publish(self._stamped_pose(psm.measured_cp(), stamp))
+        self.pub["setpoint_cp"].publish(self._stamped_pose(psm.setpoint_cp(), stamp))
+        js = self._JointState()
+        js.header.stamp = stamp
+        js.name = ["outer_yaw", "outer_pitch", "outer_insertion"]
+        js.position = [float(v) for v in psm.measured_js()]
+        self.pub["measured_js"].publish(js)
+
+    def _publish_state(self, stamp) -> None:
+        state = self.psm.operating_state()
+        message = self._msgs.OperatingState()
+        message.header.stamp = stamp
+        message.state, message.is_homed, message.is_busy = (state.state.value, state.is_homed,
+                                                            state.is_busy)
+        self.pub["operating_state"].publish(message)
+
+    def _publish_images(self, stamp) -> None:
+        shafts = self.world.shafts_mm()
+        left = self.field.capture(shafts_mm=shafts).image
+        right = self.field.capture(right=True, shafts_mm=shafts).image
+        intrinsics = self.field.endoscope.intrinsics
+        baseline_m = self.field.endoscope.baseline_mm / 1000.0
+        for side, image, tx in (("left", left, 0.0), ("right", right, -baseline_m)):
+            message = self._Image()
+            message.header.stamp, message.header.frame_id = stamp, f"{self.camera_ns[1:]}_{side}"
+            message.height, message.width = image.shape[:2]
+            message.encoding, message.is_bigendian = "bgr8", 0
+            message.step = image.shape[1] * 3
+            message.data = np.ascontiguousarray(image).tobytes()
+            self.pub[side].publish(message)
+            info = self._CameraInfo()
+            info.header = message.header
+            info.height, info.width = message.height, message.width
+            info.distortion_model, info.D = "plumb_bob", [0.0] * 5
+            K = np.asarray(intrinsics.K, float)
+            info.K = [float(v) for v in K.reshape(-1)]
+            info.R = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
+            fx = K[0, 0]
+            info.P = [fx, 0.0, K[0, 2], tx * fx, 0.0, K[1, 1], K[1, 2], 0.0, 0.0, 0.0, 1.0, 0.0]
+            self.pub[f"{side}_info"].publish(info)
+
+    def truth(self) -> dict:
+        fluid = self.field.fluid
+        return {"time_s": self.world.clock.now_s(), "injected_ml": fluid.injected_ml,
+                "removed_ml": fluid.removed_ml, "remaining_ml": fluid.present_ml,
+                "max_penetration_mm": self.world.max_penetration_mm,
+                "valve_open": self.world.valve.is_open, "fault": self.fault_reason,
+                "bleeding": self.world.clock.now_s() >= self.bleed_after_s}
+
+    # -- running ----------------------------------------------------------------------------
+    def step(self) -> None:
+        """One 10 ms step: commands, the arm, the fluid (once the bleed has begun)."""
+        while self._commands:
+            self._apply(*self._commands.popleft())
+        world = self.world
+        world.clock.advance(TICK_S)
+        self.psm.tick(TICK_S)
+        sinks = world._suction(world.tip_world_mm())
+        if world.clock.now_s() >= self.bleed_after_s:
+            self.field.advance(TICK_S, sinks)
+        self.ticks += 1
+
+    def run(self, duration_s: float | None = None) -> None:
+        start = time.monotonic()
+        next_state = next_truth = next_frame = 0.0
+        self._state_due = True
+        last_state = None
+        while not self._stop.is_set() and not self.ral.is_shutdown():
+            sim_s = self.ticks * TICK_S
+            if duration_s is not None and sim_s >= duration_s:
+                break
+            ahead = start + self.lag_s + sim_s - time.monotonic()
+            if ahead > 0:
+                time.sleep(ahead)
+            elif ahead < -0.25:
+                self.lag_s += -ahead  # too slow for real time: fall behind, do not race
+            self.step()
+            stamp = self.ral.now()
+            self._publish_arm(stamp)
+            state = self.psm.operating_state()
+            if self._state_due or state != last_state or sim_s >= next_state:
+                self._publish_state(stamp)
+                last_state, self._state_due = state, False
+                next_state = sim_s + STATE_PERIOD_S
+            if sim_s >= next_frame:
+                self._publish_images(stamp)
+                next_frame += 1.0 / self.field.fps
+            if sim_s >= next_truth:
+                self.pub["truth"].publish(self._String(data=json.dumps(self.truth())))
+                next_truth = sim_s + TRUTH_PERIOD_S
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        self.ral.close()
+        self.world.close()
+
+
+def _position(message) -> np.ndarray:
+    p = message.pose.position
+    return np.array([p.x, p.y, p.z], float)
+
+
+def add_parser(sim_commands) -> None:
+    p = sim_commands.add_parser("ros", help="the simulated cavity as a ROS 1 system: a CRTK "
+                                "PSM, a stereo endoscope, a suction valve, in real time")
+    p.add_argument("--scene", default="cavity")
+    p.add_argument("--injection", default="top-left")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--arm-namespace", default="PSM1")
+    p.add_argument("--camera-namespace", default="endoscope")
+    p.add_argument("--bleed-after", type=float, default=3.0, metavar="S",
+                   help="the bleed starts this long after start-up (default 3 s)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after this much simulated time (default: until Ctrl-C)")
+    p.add_argument("--registration-out", metavar="FILE", help="write the set-up's "
+                   "calibration (intrinsics, T_base_camera_m, workspace, baseline) as JSON")
+    p.add_argument("--master-uri", default=None, help="the ROS master (default: "
+                   "$ROS_MASTER_URI, else http://127.0.0.1:11311)")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(args) -> int:
+    from app.ros.ral import Ral
+
+    ral = Ral("clearfield_sim", args.master_uri, anonymous=False)
+    node = SimRosNode(ral, args.scene, args.injection, args.seed, args.width, args.height,
+                      args.arm_namespace, args.camera_namespace, args.bleed_after)
+    if args.registration_out:
+        node.world.calibration.save(args.registration_out)
+    print(f"ClearField simulator on ROS: arm {node.arm_ns}, endoscope {node.camera_ns}, "
+          f"valve {node.arm_ns}/suction, truth /clearfield_sim/ground_truth; the bleed "
+          f"starts in {args.bleed_after:g} s", flush=True)
+    try:
+        node.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.close()
+        ral.shutdown("clearfield sim ros stopped")
+    return 0
