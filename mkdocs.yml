@@ -16,6 +16,7 @@ nav:
   - The method: algorithm.md
   - Results: results.md
   - The simulator: simulator.md
+  - A da Vinci over ROS: ros.md
   - Safety: safety.md
   - Architecture: architecture.md
   - Development: development.md
