@@ -1,0 +1,145 @@
+"""The endoscope and the suction valve on ROS topics: the loop's FrameSource and SuctionValve.
+
+`RosStereoCamera` reads `sensor_msgs/Image` (`bgr8`, `rgb8` or `mono8`, without cv_bridge)
+on `/<camera>/left/image_raw` and `/<camera>/right/image_raw`, pairs them by stamp, and
+hands the loop the newest pair as a `Frame` stamped on the loop's clock (its age kept).
+`camera_info` gives the intrinsics and the baseline (`calibration_from_info`). `RosValve`
+publishes the valve command on a `std_msgs/Bool` topic.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+from core.ports import Frame, FrameSource, SuctionValve, ValveError
+
+__all__ = ["RosStereoCamera", "RosValve", "image_to_bgr", "info_to_intrinsics"]
+
+PAIR_TOLERANCE_S = 0.005  # left and right of one exposure carry stamps this close
+
+
+def image_to_bgr(message) -> np.ndarray:
+    """sensor_msgs/Image -> uint8 (H, W, 3) BGR; ValueError for another encoding."""
+    h, w, step = message.height, message.width, message.step
+    data = np.frombuffer(message.data, np.uint8)
+    channels = {"bgr8": 3, "rgb8": 3, "mono8": 1}.get(message.encoding)
+    if channels is None:
+        raise ValueError(f"image encoding {message.encoding!r} is not supported (bgr8, rgb8 "
+                         "or mono8)")
+    if step < w * channels or data.size < h * step:
+        raise ValueError(f"image data too short: {data.size} bytes for {h} rows of {step}")
+    rows = data[:h * step].reshape(h, step)[:, :w * channels]
+    if channels == 1:
+        return np.repeat(rows.reshape(h, w, 1), 3, axis=2)
+    image = rows.reshape(h, w, 3)
+    return np.ascontiguousarray(image[:, :, ::-1]) if message.encoding == "rgb8" else image.copy()
+
+
+def info_to_intrinsics(message) -> tuple[np.ndarray, int, int, float | None]:
+    """sensor_msgs/CameraInfo -> (K 3x3, width, height, baseline in mm or None): a right
+    camera's P has -fx * baseline in its fourth element (ROS's stereo convention)."""
+    K = np.asarray(message.K, float).reshape(3, 3)
+    P = np.asarray(message.P, float).reshape(3, 4)
+    baseline_mm = -1000.0 * P[0, 3] / P[0, 0] if P[0, 0] and P[0, 3] else None
+    return K, int(message.width), int(message.height), baseline_mm
+
+
+class RosStereoCamera(FrameSource):
+    """The stereo endoscope under `/<camera>/`.
+
+    Args:
+        ral: the ROS layer.
+        namespace: the camera's name, e.g. "endoscope".
+        clock_now_s: the loop's clock (frames are stamped on it); default: ROS time.
+        stereo: also read the right eye.
+    """
+
+    def __init__(self, ral, namespace: str = "endoscope",
+                 clock_now_s: Callable[[], float] | None = None, stereo: bool = True) -> None:
+        from sensor_msgs.msg import CameraInfo, Image
+
+        self.ral, self.namespace = ral, namespace.strip("/")
+        self._clock = clock_now_s or ral.now_s
+        self._lock = threading.Lock()
+        self._left: list = []  # newest few (stamp, message)
+        self._right: list = []
+        self._info: dict[str, object] = {}
+        self._index = 0
+        self._last_stamp: float | None = None
+        self.received = 0
+        self.stereo = stereo
+        ns = f"/{self.namespace}"
+        ral.subscriber(f"{ns}/left/image_raw", Image, self._keeper(self._left), queue_size=2)
+        ral.subscriber(f"{ns}/left/camera_info", CameraInfo, self._info_keeper("left"))
+        if stereo:
+            ral.subscriber(f"{ns}/right/image_raw", Image, self._keeper(self._right),
+                           queue_size=2)
+            ral.subscriber(f"{ns}/right/camera_info", CameraInfo, self._info_keeper("right"))
+
+    def _keeper(self, kept: list):
+        def keep(message) -> None:
+            with self._lock:
+                kept.append((message.header.stamp.to_sec(), message))
+                del kept[:-4]
+                if kept is self._left:
+                    self.received += 1
+        return keep
+
+    def _info_keeper(self, side: str):
+        def keep(message) -> None:
+            self._info[side] = message
+        return keep
+
+    def info(self, side: str = "left"):
+        """The newest camera_info of one eye, or None."""
+        return self._info.get(side)
+
+    def read(self) -> Frame | None:
+        with self._lock:
+            if not self._left:
+                return None
+            stamp, left = self._left[-1]
+            if self._last_stamp is not None and stamp <= self._last_stamp:
+                return None
+            right = None
+            if self.stereo:
+                match = [m for s, m in self._right if abs(s - stamp) <= PAIR_TOLERANCE_S]
+                if not match:
+                    return None  # its right eye has not arrived yet
+                right = match[-1]
+            self._last_stamp = stamp
+        age_s = max(0.0, self.ral.now_s() - stamp)
+        frame = Frame(image_to_bgr(left), self._clock() - age_s, self._index,
+                      right=None if right is None else (lambda m=right: image_to_bgr(m)))
+        self._index += 1
+        return frame
+
+    @property
+    def fps(self) -> float | None:
+        return 30.0
+
+
+class RosValve(SuctionValve):
+    """The suction valve as a `std_msgs/Bool` command (latched: a late subscriber gets the
+    last one)."""
+
+    def __init__(self, ral, topic: str = "/PSM1/suction") -> None:
+        from std_msgs.msg import Bool
+
+        self._Bool = Bool
+        self._publisher = ral.publisher(topic, Bool, queue_size=1, latch=True)
+        self._open = False
+
+    def set_open(self, is_open: bool) -> None:
+        try:
+            self._publisher.publish(self._Bool(data=bool(is_open)))
+        except Exception as error:  # rospy's ROSException and its kin
+            raise ValveError(f"the valve command could not be sent: {error}") from error
+        self._open = bool(is_open)
+
+    @property
+    def is_open(self) -> bool:
+        return self._open
