@@ -20,17 +20,22 @@ __all__ = ["ServerThread", "add_parser", "serve"]
 def add_parser(commands) -> None:
     p = commands.add_parser("serve", help="the supervision app: dashboard, API and 3D view "
                             "on the simulated field, or advice on your own video")
-    p.add_argument("--source", default="sim", metavar="sim|PATH|DEVICE",
-                   help="what the endoscope is: sim (the simulated cavity, default), a video "
-                   "file or folder of frames, or a camera index")
+    p.add_argument("--source", default="sim", metavar="sim|ros|PATH|DEVICE",
+                   help="what the endoscope is: sim (the simulated cavity, default), ros (a "
+                   "stereo endoscope on ROS image topics), a video file or folder of frames, "
+                   "or a camera index")
     p.add_argument("--right", metavar="PATH|DEVICE", help="the right eye of a stereo pair "
                    "(gives depth, with a calibration's baseline)")
-    p.add_argument("--arm", choices=("sim", "none"), default=None,
-                   help="sim: the simulated PSM (with --source sim); none: advisory, nothing "
-                   "moves (default for a video or camera)")
+    p.add_argument("--arm", choices=("sim", "ros", "none"), default=None,
+                   help="sim: the simulated PSM (with --source sim); ros: a dVRK PSM over "
+                   "CRTK (with --source ros); none: advisory, nothing moves (default for a "
+                   "video or camera)")
+    p.add_argument("--arm-namespace", default="PSM1", help="on ROS: the arm (default PSM1)")
+    p.add_argument("--camera-namespace", default="endoscope",
+                   help="on ROS: the stereo endoscope (default endoscope)")
     p.add_argument("--loop", action="store_true", help="replay a video file at its end")
-    p.add_argument("--calibration", metavar="FILE", help="a calibration JSON (intrinsics, "
-                   "T_base_camera_m, workspace, baseline_mm)")
+    p.add_argument("--calibration", "--registration", metavar="FILE", help="a calibration "
+                   "JSON (intrinsics, T_base_camera_m, workspace, baseline_mm)")
     p.add_argument("--scene", default=TrialRequest.scene,
                    help=f"the scene (default: {TrialRequest.scene})")
     p.add_argument("--injection", default=TrialRequest.injection,
@@ -62,7 +67,8 @@ def _cmd(args: argparse.Namespace) -> int:
         if args.allow_host else ()
     arm = args.arm or ("sim" if args.source == "sim" else "none")
     viser_port = args.viser_port if args.source == "sim" else 0  # the 3D view shows the sim
-    spec = SourceSpec(args.source, args.right, arm, args.loop, args.calibration)
+    spec = SourceSpec(args.source, args.right, arm, args.loop, args.calibration,
+                      args.arm_namespace, args.camera_namespace)
     spec.check()
     trial = TrialRequest(scene=args.scene, injection=args.injection, seed=args.seed,
                          mode=args.mode, realtime=not args.headless)

@@ -27,7 +27,7 @@ __all__ = ["ARMS", "MODES", "TRIAL_SCENES", "SimSession", "SourceSpec", "TrialRe
 
 TICK_S = 0.01  # one control period
 TRIAL_SCENES = ("cavity",)  # the scenes built for suction trials (the paper's cavity)
-ArmName = Literal["sim", "none"]
+ArmName = Literal["sim", "ros", "none"]
 ARMS: tuple[str, ...] = get_args(ArmName)
 WORKING_WIDTH_PX = 160  # the detector's grid, whatever the input size (as the benchmarks)
 
@@ -87,6 +87,8 @@ class SourceSpec:
         arm: "sim" (the simulated PSM; only with the simulated source) or "none" (advisory).
         loop: replay a video file at its end.
         calibration: a calibration JSON file (core.ports.Calibration), or None.
+        arm_namespace, camera_namespace: on ROS (source "ros"), where the PSM and the
+            stereo endoscope are.
     """
 
     source: str = "sim"
@@ -94,10 +96,16 @@ class SourceSpec:
     arm: ArmName = "sim"
     loop: bool = False
     calibration: str | None = None
+    arm_namespace: str = "PSM1"
+    camera_namespace: str = "endoscope"
 
     @property
     def simulated(self) -> bool:
         return self.source == "sim"
+
+    @property
+    def ros(self) -> bool:
+        return self.source == "ros"
 
     def check(self) -> None:
         """Raises InputError naming what cannot be used."""
@@ -110,8 +118,24 @@ class SourceSpec:
             return
         if self.arm == "sim":
             raise InputError(f"--source {self.source} has no simulated arm to drive: use "
-                             "--arm none (advisory)")
-        for name in (self.source, self.right):
+                             "--arm none (advisory)" + (" or --arm ros" if self.ros else ""))
+        if self.arm == "ros" and not self.ros:
+            raise InputError("--arm ros drives a PSM over ROS: use it with --source ros")
+        if self.ros:
+            if self.arm == "ros" and self.calibration is None:
+                raise InputError("--arm ros needs the camera-to-arm registration: "
+                                 "--calibration FILE (clearfield sim ros "
+                                 "--registration-out writes the simulator's)")
+            if self.right is not None:
+                raise InputError("--right is for a video or camera; on ROS the right eye "
+                                 "is /<camera>/right/image_raw")
+            from app.ros.ral import RosUnavailable, ensure_ros
+            try:
+                ensure_ros()
+            except RosUnavailable as error:
+                raise InputError(str(error)) from None
+
+        for name in (() if self.ros else (self.source, self.right)):
             if name is not None and not name.isdigit() and not Path(name).exists():
                 raise InputError(f"{name}: no such video file or folder")
         if self.calibration is not None:
@@ -287,4 +311,9 @@ def make_session(request: TrialRequest, spec: SourceSpec, veto_cooldown_s: float
     if request.mode not in MODES:
         raise TrialRequestError(f"unknown mode {request.mode!r}; valid modes: "
                                 f"{', '.join(MODES)}")
+    if request.auto_approve:
+        raise TrialRequestError("auto_approve is for the simulated arm only")
+    if spec.ros:
+        from app.ros.session import RosSession
+        return RosSession(request, spec, veto_cooldown_s)
     return VideoSession(request, spec, veto_cooldown_s)

@@ -1,0 +1,157 @@
+"""The supervision app's session on ROS: a stereo endoscope on image topics and a dVRK PSM
+over CRTK (or no arm: advice only), run by the same autonomy loop as the simulator.
+
+The arm must be ENABLED and homed before a session starts (`clearfield robot check` does
+both): the app never powers or homes a real arm by itself, since homing moves it. Every
+10 ms the loop steps on the wall clock; the supervisor paces the steps (`time_s` is the
+schedule, ticks x 10 ms), so while an execution runs servo_cp goes out at 100 Hz.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from core.autonomy import AutonomyLoop, LoopConfig, Phase, wait
+from core.ports import Calibration, StereoDepth, WallClock
+
+__all__ = ["RosSession"]
+
+TICK_S = 0.01
+FIRST_FRAME_TIMEOUT_S = 10.0
+
+
+class RosSession:
+    """One trial on ROS (the interface of app.web.session's sessions).
+
+    Args:
+        request: the trial (its mode; the simulator's fields are ignored).
+        spec: what is supervised (app.web.session.SourceSpec with source "ros").
+        veto_cooldown_s: after a veto, the next proposal waits this long.
+    """
+
+    kind = "ros"
+
+    def __init__(self, request, spec, veto_cooldown_s: float) -> None:
+        from app.ros.crtk import CrtkArm, CrtkError
+        from app.ros.devices import RosStereoCamera, RosValve
+        from app.ros.ral import Ral
+
+        self.request, self.spec = request, spec
+        self.clock = WallClock()
+        self.ral = Ral("clearfield_serve")
+        self.camera = RosStereoCamera(self.ral, spec.camera_namespace, self.clock.now_s)
+        self.crtk = None
+        valve = None
+        try:
+            if spec.arm == "ros":
+                self.crtk = CrtkArm(self.ral, spec.arm_namespace, self.clock.now_s)
+                self.crtk.wait_connected(5.0)
+                state = self.crtk.operating_state()
+                if state.state.value != "ENABLED" or not state.is_homed:
+                    raise CrtkError(f"/{spec.arm_namespace} is {state.state.value}"
+                                    f"{'' if state.is_homed else ', not homed'}: run "
+                                    f"`clearfield robot check --arm-namespace "
+                                    f"{spec.arm_namespace}` first (it enables and homes)")
+                valve = RosValve(self.ral, f"/{spec.arm_namespace}/suction")
+            first = self._first_frame()
+        except Exception:
+            self.ral.close()
+            raise
+        height, width = first.shape
+        calibration = Calibration.load(spec.calibration) if spec.calibration else None
+        if calibration is None:
+            from app.web.session import _calibration
+            calibration = _calibration(None, width, height)
+        elif (calibration.width_px, calibration.height_px) != (width, height):
+            calibration = calibration.scaled(width, height)
+        self.calibration = calibration
+        depth = None
+        if first.has_right and calibration.baseline_mm:
+            near, far = calibration.depth_range_mm()
+            depth = StereoDepth(calibration.camera, calibration.baseline_mm, near, far)
+        from app.web.session import _pipeline
+
+        config = LoopConfig(mode=request.mode, veto_cooldown_s=veto_cooldown_s)
+        self.loop = AutonomyLoop(self.camera, calibration, self.clock, arm=self.crtk,
+                                 depth=depth, valve=valve, config=config,
+                                 pipeline=_pipeline(width), hook=wait)
+        self.ticks = 0
+        self._end_reason: str | None = None
+
+    def _first_frame(self):
+        deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S
+        while time.monotonic() < deadline:
+            frame = self.camera.read()
+            if frame is not None:
+                self.camera._last_stamp = None  # the loop reads it again, as its first
+                return frame
+            time.sleep(0.02)
+        raise TimeoutError(f"no stereo frame on /{self.spec.camera_namespace}/left|right/"
+                           f"image_raw within {FIRST_FRAME_TIMEOUT_S:g} s")
+
+    @property
+    def time_s(self) -> float:
+        """The schedule the supervisor paces to: 10 ms a tick."""
+        return self.ticks * TICK_S
+
+    @property
+    def done(self) -> bool:
+        return self.loop.phase is Phase.DONE
+
+    def tick(self) -> None:
+        self.ticks += 1
+        self.loop.step()
+
+    def image(self) -> tuple[np.ndarray, float] | None:
+        frame = self.loop.last_frame
+        return None if frame is None else (frame.image, frame.time_s)
+
+    def describe(self) -> dict:
+        source = f"ROS endoscope /{self.spec.camera_namespace}"
+        if self.crtk is None:
+            return {"kind": self.kind, "source": source,
+                    "arm": "none (advisory: nothing moves)", "advisory": True}
+        return {"kind": self.kind, "source": source,
+                "arm": f"dVRK PSM /{self.spec.arm_namespace} over CRTK", "advisory": False}
+
+    def to_world_mm(self, points_base_m: np.ndarray) -> np.ndarray:
+        return 1000.0 * np.asarray(points_base_m, float)  # the arm's base frame, mm
+
+    def figures(self) -> dict:
+        result = self.loop.last_result
+        return {"time_s": self.clock.now_s(),
+                "blood_area_pct": float(result.region.mean() * 100.0) if result else 0.0,
+                "frames": self.camera.received, "proposals": self.loop.metrics.proposals}
+
+    def metrics(self) -> dict:
+        m = self.loop.metrics
+        return {"ready_s": m.ready_s, "proposals": m.proposals, "end_reason": self._end_reason
+                or self.loop.fault, "duration_s": self.clock.now_s()}
+
+    def arm(self) -> dict | None:
+        if self.crtk is None:
+            return None
+        try:
+            state = self.crtk.operating_state()
+            tip, _ = self.crtk.measured_cp()
+            joints, _ = self.crtk.measured_js()
+        except Exception as error:  # noqa: BLE001 - the loop holds on it; the view says so
+            return {"state": "UNKNOWN", "is_homed": False, "is_busy": False, "holding": True,
+                    "tip_world_mm": [], "joints": [], "error": str(error)}
+        return {"state": state.state.value, "is_homed": state.is_homed,
+                "is_busy": state.is_busy, "holding": self.loop.phase is not Phase.EXECUTING,
+                "tip_world_mm": np.round(1000.0 * tip[:3, 3], 2).tolist(),
+                "joints": np.round(joints, 5).tolist()}
+
+    def end_reason(self) -> str | None:
+        return self._end_reason
+
+    def close(self) -> None:
+        if self.crtk is not None:
+            try:
+                self.crtk.hold()
+            except Exception:  # noqa: BLE001 - closing: the hold is the best effort left
+                pass
+        self.ral.close()
