@@ -45,8 +45,15 @@ function say(text, kind = "") {
 function connect() {
   const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/live`);
   ws.binaryType = "arraybuffer";
-  ws.onopen = () => { $("link").textContent = "live"; $("link").className = "link up"; };
+  // The dead-man: while a real arm executes, the server holds it unless a dashboard has
+  // answered within a second. This page answers four times a second while it is open.
+  let beat = null;
+  ws.onopen = () => {
+    $("link").textContent = "live"; $("link").className = "link up";
+    beat = setInterval(() => { if (ws.readyState === WebSocket.OPEN) ws.send("alive"); }, 250);
+  };
   ws.onclose = () => {
+    if (beat) clearInterval(beat);
     $("link").textContent = "reconnecting…"; $("link").className = "link";
     setTimeout(connect, 1000);
   };

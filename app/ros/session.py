@@ -16,10 +16,15 @@ import numpy as np
 from core.autonomy import AutonomyLoop, LoopConfig, Phase, wait
 from core.ports import Calibration, StereoDepth, WallClock
 
-__all__ = ["RosSession"]
+__all__ = ["ArmLost", "RosSession"]
 
 TICK_S = 0.01
 FIRST_FRAME_TIMEOUT_S = 10.0
+ARM_LOST_S = 0.5  # no measured_cp for this long, at any phase: the arm is gone
+
+
+class ArmLost(RuntimeError):
+    """The arm stopped publishing; the trial cannot go on."""
 
 
 class RosSession:
@@ -103,6 +108,14 @@ class RosSession:
     def tick(self) -> None:
         self.ticks += 1
         self.loop.step()
+        if self.crtk is not None:
+            stamp = self.crtk.newest_stamp_s("measured_cp")
+            age_s = self.ral.now_s() - stamp if stamp is not None else float("inf")
+            if age_s > ARM_LOST_S:
+                # The supervisor ends the trial as failed with this reason (the loop holds
+                # the arm and closes the valve first); the app stays up.
+                raise ArmLost(f"/{self.spec.arm_namespace} went silent: no measured_cp for "
+                              f"{age_s:.2f} s (the arm's node died, or its link)")
 
     def image(self) -> tuple[np.ndarray, float] | None:
         frame = self.loop.last_frame

@@ -8,7 +8,9 @@
 - the suction valve on `/<arm>/suction` (std_msgs/Bool): the tip drinks only while open;
 - the ground truth on `/clearfield_sim/ground_truth` (std_msgs/String, JSON with
   `injected_ml`, `removed_ml`, `remaining_ml`, `time_s`, `max_penetration_mm`), about
-  10 Hz, for tests and benchmarks only: the app never reads it.
+  10 Hz, for tests and benchmarks only: the app never reads it;
+- fault injection on `/clearfield_sim/inject` (std_msgs/String: `freeze_camera`,
+  `thaw_camera`, `fault_arm`), for tests.
 
 Commands arrive on rospy's threads and are applied by the simulation's own thread, in
 order, between two 10 ms steps (PyBullet is not thread-safe).
@@ -101,6 +103,10 @@ class SimRosNode:
         ral.subscriber(f"{a}/hold", Empty, lambda m: self._commands.append(("hold", None)))
         ral.subscriber(f"{a}/suction", Bool,
                        lambda m: self._commands.append(("valve", bool(m.data))))
+        # Fault injection, for tests: "freeze_camera", "thaw_camera", "fault_arm".
+        ral.subscriber("/clearfield_sim/inject", String,
+                       lambda m: self._commands.append(("inject", m.data)))
+        self.camera_frozen = False
 
     # -- commands (the simulation's thread) -------------------------------------------------
     def _apply(self, kind: str, value) -> None:
@@ -125,6 +131,12 @@ class SimRosNode:
                 psm.hold()
             elif kind == "valve":
                 self.world.valve.set_open(value)
+            elif kind == "inject":
+                if value in ("freeze_camera", "thaw_camera"):
+                    self.camera_frozen = value == "freeze_camera"
+                elif value == "fault_arm":
+                    self.fault_reason = "injected fault"
+                    psm.fault(self.fault_reason)
         except IKError as error:
             self.fault_reason = f"{kind} to an unreachable goal: {error}"
             psm.fault(self.fault_reason)
@@ -228,7 +240,8 @@ class SimRosNode:
                 last_state, self._state_due = state, False
                 next_state = sim_s + STATE_PERIOD_S
             if sim_s >= next_frame:
-                self._publish_images(stamp)
+                if not self.camera_frozen:
+                    self._publish_images(stamp)
                 next_frame += 1.0 / self.field.fps
             if sim_s >= next_truth:
                 self.pub["truth"].publish(self._String(data=json.dumps(self.truth())))

@@ -16,6 +16,7 @@ from starlette.middleware.trustedhost import TrustedHostMiddleware
 from app.web.api import live, routes, viser_proxy
 from app.web.api.deps import Reader
 from app.web.api.schemas import ConfigView
+from app.web.deadman import DeadMan, Heartbeats
 from app.web.engine import EngineError
 from app.web.frames import FrameHub
 from app.web.guard import Guard
@@ -65,14 +66,22 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
                                 settings.cooldown_s, spec=settings.spec)
 
     credentials = Credentials(settings.token, settings.db_path)
+    heartbeats = Heartbeats()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         credentials.start()
         supervisor.start()
+        deadman = None
+        if settings.deadman_s:
+            deadman = DeadMan(supervisor, heartbeats, settings.deadman_s)
+            deadman.start()
+        app.state.deadman = deadman
         if settings.start_trial:
             supervisor.start_trial(settings.trial)
         yield
+        if deadman is not None:
+            deadman.stop()
         supervisor.stop()
         credentials.stop()
 
@@ -82,6 +91,7 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
                   description=API_DESCRIPTION)
     app.state.settings, app.state.supervisor, app.state.hub = settings, supervisor, hub
     app.state.viser_port, app.state.credentials = viser_port, credentials
+    app.state.heartbeats = heartbeats
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.hosts)
     app.add_middleware(Guard, credentials=credentials)  # outermost: before any body is read
 

@@ -11,6 +11,7 @@ import logging
 import os
 import sys
 
+from app.io.video import InputError
 from app.web.session import MODES, SourceSpec, TrialRequest
 from app.web.settings import TOKEN_ENV, Settings
 
@@ -57,6 +58,11 @@ def add_parser(commands) -> None:
                    help="keep the endoscope frame off the 3D view")
     p.add_argument("--allow-auto-approve", action="store_true",
                    help="let a trial ask for auto_approve (simulated arm only; off by default)")
+    p.add_argument("--deadman", type=float, default=None, metavar="S",
+                   help="hold an execution when no dashboard has answered for S seconds "
+                   "(default: 1 with --arm ros, else off)")
+    p.add_argument("--no-deadman", action="store_true",
+                   help="no dead-man, even with a real arm (scripted trials)")
     p.add_argument("--no-trial", action="store_true", help="start without a trial "
                    "(POST /api/trials starts one)")
     p.set_defaults(func=_cmd)
@@ -67,6 +73,8 @@ def _cmd(args: argparse.Namespace) -> int:
         if args.allow_host else ()
     arm = args.arm or ("sim" if args.source == "sim" else "none")
     viser_port = args.viser_port if args.source == "sim" else 0  # the 3D view shows the sim
+    if args.deadman is not None and not args.deadman > 0:
+        raise InputError(f"--deadman must be a positive number of seconds, got {args.deadman}")
     spec = SourceSpec(args.source, args.right, arm, args.loop, args.calibration,
                       args.arm_namespace, args.camera_namespace)
     spec.check()
@@ -78,7 +86,9 @@ def _cmd(args: argparse.Namespace) -> int:
                         db_path=args.db, allowed_hosts=hosts, trial=trial, spec=spec,
                         start_trial=not args.no_trial,
                         allow_auto_approve=args.allow_auto_approve,
-                        show_3d_image=not args.no_3d_image)
+                        show_3d_image=not args.no_3d_image,
+                        deadman_s=None if args.no_deadman else
+                        (args.deadman or (1.0 if arm == "ros" else None)))
     from app.web.store import Store
     Store(settings.db_path).close()  # a bad --db fails here, in one line, before anything runs
     return serve(settings)

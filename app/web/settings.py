@@ -64,6 +64,9 @@ class Settings:
     start_trial: bool = True
     allow_auto_approve: bool = False  # `clearfield serve --allow-auto-approve`: sim arm only
     show_3d_image: bool = True  # the endoscope frame on the 3D view (--no-3d-image: off)
+    # The dead-man (app.web.deadman): an execution with no dashboard answering for this
+    # long holds; None: off (the default but for a real arm, `serve --arm ros`).
+    deadman_s: float | None = None
 
     def __post_init__(self) -> None:
         bits = token_bits(self.token)

@@ -49,27 +49,13 @@ class Serve:
 
 
 def test_a_closed_loop_trial_over_ros(roscore, ral, tmp_path):
-    from std_msgs.msg import String
-
-    truths = []
-    ral.subscriber("/clearfield_sim/ground_truth", String,
-                   lambda m: truths.append(json.loads(m.data)))
-    sim = SimRos(roscore, tmp_path, "--bleed-after", "4")
-    serve = None
+    setup = Setup(roscore, ral, tmp_path)
+    truths, api = setup.truths, setup.api
     try:
-        wait_until(lambda: truths, 30, "the simulator")
-        check = subprocess.run([sys.executable, "-m", "app.cli", "robot", "check", "--json",
-                                "--master-uri", roscore], capture_output=True, text=True,
-                               timeout=60, env={**os.environ, "ROS_MASTER_URI": roscore})
-        assert check.returncode == 0, check.stdout + check.stderr
-        serve = Serve(roscore, tmp_path, "--arm", "ros", "--calibration",
-                      str(sim.registration), "--mode", "closed-loop")
-        api = httpx.Client(base_url=serve.url, headers=AUTH, timeout=10)
         state = wait_until(lambda: (s := api.get("/api/state").json())["trial"] and s, 30,
                            "the trial")
         assert state["session"]["kind"] == "ros" and not state["session"]["advisory"]
-        tip_before = None
-        approved, started = [], time.monotonic()
+        approved, started, first = [], time.monotonic(), True
         while time.monotonic() - started < 150:
             truth = truths[-1]
             if truth["injected_ml"] > 45 and truth["remaining_ml"] < 0.05 * truth[
@@ -77,10 +63,9 @@ def test_a_closed_loop_trial_over_ros(roscore, ral, tmp_path):
                 break
             current = api.get("/api/proposals/current")
             if current.status_code == 200 and current.json()["id"] not in approved:
-                if tip_before is None:
-                    tip_before = api.get("/api/state").json()["arm"]["tip_world_mm"]
-                    # Nothing has moved before the first approval.
+                if first:  # nothing has moved, nor sucked, before the first approval
                     assert truths[-1]["valve_open"] is False
+                    first = False
                 pid = current.json()["id"]
                 assert api.post(f"/api/proposals/{pid}/approve").status_code == 200
                 approved.append(pid)
@@ -94,11 +79,151 @@ def test_a_closed_loop_trial_over_ros(roscore, ral, tmp_path):
               f"{trial['metrics']}")
         assert approved, "no proposal came"
         assert all(e["actor"] == "operator" for e in events if e["kind"] == "approve")
-        assert removed_pct >= 95.0, (removed_pct, serve.log.read_text()[-3000:])
+        assert not [e for e in events if e["actor"] == "dead-man"]  # watched throughout
+        assert removed_pct >= 95.0, (removed_pct, setup.serve.log.read_text()[-3000:])
     finally:
-        if serve is not None:
-            serve.stop()
-        sim.stop()
+        setup.close()
+
+
+class Dashboard:
+    """A dashboard's live channel, answering the dead-man four times a second."""
+
+    def __init__(self, url: str) -> None:
+        import threading
+
+        from websockets.sync.client import connect
+
+        cookie = httpx.post(f"{url}/api/session", headers=AUTH).cookies["clearfield_session"]
+        self.ws = connect(url.replace("http://", "ws://") + "/api/live", additional_headers={
+            "Cookie": f"clearfield_session={cookie}", "Origin": url})
+        self.running = True
+        threading.Thread(target=self._beat, daemon=True).start()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _beat(self) -> None:
+        while self.running:
+            try:
+                self.ws.send("alive")
+            except Exception:  # noqa: BLE001 - closed
+                return
+            time.sleep(0.25)
+
+    def _read(self) -> None:
+        while self.running:
+            try:
+                if not isinstance(self.ws.recv(), str):
+                    self.ws.send("ack")
+            except Exception:  # noqa: BLE001 - closed
+                return
+
+    def close(self) -> None:
+        self.running = False
+        self.ws.close()
+
+
+class Setup:
+    """roscore's simulator, checked by `robot check`, under `serve --source ros --arm ros`
+    (its dead-man on, as by default), watched by one dashboard."""
+
+    def __init__(self, roscore, ral, tmp_path, *serve_args: str) -> None:
+        from std_msgs.msg import String
+
+        self.truths: list[dict] = []
+        ral.subscriber("/clearfield_sim/ground_truth", String,
+                       lambda m: self.truths.append(json.loads(m.data)))
+        self.inject = ral.publisher("/clearfield_sim/inject", String, queue_size=5)
+        self.sim = SimRos(roscore, tmp_path, "--bleed-after", "2")
+        self.serve = None
+        wait_until(lambda: self.truths, 30, "the simulator")
+        check = subprocess.run([sys.executable, "-m", "app.cli", "robot", "check",
+                                "--master-uri", roscore], capture_output=True, text=True,
+                               timeout=60, env={**os.environ, "ROS_MASTER_URI": roscore})
+        assert check.returncode == 0, check.stdout + check.stderr
+        self.serve = Serve(roscore, tmp_path, "--arm", "ros", "--calibration",
+                           str(self.sim.registration), "--mode", "closed-loop", *serve_args)
+        self.api = httpx.Client(base_url=self.serve.url, headers=AUTH, timeout=10)
+        self.dashboard = Dashboard(self.serve.url)
+
+    def executing(self) -> str:
+        """Approve the first proposal and wait for the arm to move."""
+        def proposal():
+            r = self.api.get("/api/proposals/current")
+            return r.json() if r.status_code == 200 else None
+        pid = wait_until(proposal, 60, "a proposal")["id"]
+        assert self.api.post(f"/api/proposals/{pid}/approve").status_code == 200
+        wait_until(lambda: self.api.get("/api/state").json()["phase"] == "EXECUTING", 10,
+                   "EXECUTING")
+        return pid
+
+    def close(self) -> None:
+        if self.serve is not None:
+            self.dashboard.close()
+            self.serve.stop()
+        self.sim.stop()
+
+
+@pytest.fixture
+def setup(roscore, ral, tmp_path):
+    s = Setup(roscore, ral, tmp_path)
+    yield s
+    s.close()
+
+
+def test_the_arm_node_dying_fails_the_trial_within_half_a_second(setup):
+    pid = setup.executing()
+    setup.sim.kill()
+    killed = time.monotonic()
+    trial = wait_until(lambda: (t := setup.api.get("/api/trials").json()[-1])["status"]
+                       != "running" and t, 5, "the trial to end")
+    noticed_s = time.monotonic() - killed
+    assert trial["status"] == "failed" and "went silent" in trial["error"], trial
+    assert noticed_s < 1.5, noticed_s  # 0.5 s of silence, and the polling's own time
+    assert setup.api.get("/api/health").status_code == 200  # the app stays up
+    assert setup.api.get(f"/api/proposals/{pid}").json()["status"] == "interrupted"
+    state = setup.api.get("/api/state").json()
+    assert state["phase"] == "DONE" and "went silent" in state["phase_text"]
+
+
+def test_a_frozen_camera_holds_the_arm(setup):
+    from std_msgs.msg import String
+
+    pid = setup.executing()
+    setup.inject.publish(String(data="freeze_camera"))
+    proposal = wait_until(lambda: (p := setup.api.get(f"/api/proposals/{pid}").json())[
+        "status"] != "executing" and p, 5, "the execution to end")
+    assert proposal["status"] == "interrupted" and "camera" in proposal["reason"], proposal
+    state = setup.api.get("/api/state").json()
+    assert state["fault"] and "camera" in state["fault"] and state["arm"]["holding"]
+    wait_until(lambda: setup.truths[-1]["valve_open"] is False, 1.0, "the valve to close")
+    kinds = [e["kind"] for e in setup.api.get("/api/events?limit=5000").json()]
+    assert "interrupted" in kinds
+
+
+def test_an_arm_in_fault_holds_and_is_recorded(setup):
+    from std_msgs.msg import String
+
+    pid = setup.executing()
+    setup.inject.publish(String(data="fault_arm"))
+    proposal = wait_until(lambda: (p := setup.api.get(f"/api/proposals/{pid}").json())[
+        "status"] != "executing" and p, 5, "the execution to end")
+    assert proposal["status"] == "interrupted" and "FAULT" in proposal["reason"], proposal
+    state = setup.api.get("/api/state").json()
+    assert "FAULT" in state["fault"] and state["arm"]["state"] == "FAULT"
+    assert setup.api.get("/api/health").status_code == 200
+
+
+def test_with_no_dashboard_answering_the_dead_man_holds_the_arm(setup):
+    pid = setup.executing()
+    setup.dashboard.close()
+    left = time.monotonic()
+    proposal = wait_until(lambda: (p := setup.api.get(f"/api/proposals/{pid}").json())[
+        "status"] != "executing" and p, 5, "the execution to end")
+    held_s = time.monotonic() - left
+    assert proposal["status"] == "aborted" and proposal["decided_by"] == "dead-man"
+    assert 0.9 < held_s < 2.0, held_s  # the 1 s limit, and the last heartbeat's age
+    aborts = [e for e in setup.api.get("/api/events?limit=5000").json()
+              if e["kind"] == "abort"]
+    assert aborts and aborts[-1]["actor"] == "dead-man"
 
 
 def test_ros_needs_its_registration_and_ros(tmp_path):

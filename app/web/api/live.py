@@ -3,7 +3,9 @@
 /api/live sends two kinds of message: text, the state as JSON (each new snapshot: about 10
 a second, and at once after each decision); binary, frame packets (app.web.frames). A client
 acknowledges each frame packet with the text "ack"; the next one goes out only then, and
-it is the newest there is, so a slow client skips frames instead of queueing them.
+it is the newest there is, so a slow client skips frames instead of queueing them. A
+dashboard also sends "alive" four times a second: the dead-man (app.web.deadman) holds a
+real arm's execution when no dashboard has answered for a second.
 """
 
 from __future__ import annotations
@@ -40,10 +42,15 @@ async def live(websocket: WebSocket) -> None:
     def on_state(_version: int) -> None:  # called from the simulation thread
         loop.call_soon_threadsafe(changed.set)
 
+    heartbeats = app.state.heartbeats
+
     async def receive() -> None:
         while True:
-            if await websocket.receive_text() == "ack":
+            text = await websocket.receive_text()
+            if text == "ack":
                 acked.set()
+            elif text == "alive":
+                heartbeats.beat()
 
     async def frames() -> None:
         seq = 0
