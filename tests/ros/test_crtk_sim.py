@@ -46,9 +46,11 @@ def test_a_client_enables_homes_moves_and_streams(arm, ral):
     for i in range(1, 21):
         arm.servo_cp(goal - [0.0, 0.0, 0.004 * i / 20])
         time.sleep(0.01)
-    wait_until(lambda: np.linalg.norm(arm.measured_cp()[0][:3, 3] - start[:3, 3]) < 2e-4, 2,
+    # The last setpoint is the start itself: both come back to it (to rounding).
+    wait_until(lambda: np.linalg.norm(arm.setpoint_cp()[0][:3, 3] - start[:3, 3]) < 1e-6, 2,
+               "setpoint_cp to echo the last servo_cp")
+    wait_until(lambda: np.linalg.norm(arm.measured_cp()[0][:3, 3] - start[:3, 3]) < 1e-6, 2,
                "the arm back at its start")
-    assert np.linalg.norm(arm.setpoint_cp()[0][:3, 3] - start[:3, 3]) < 2e-4
     # hold: the setpoint becomes where it is.
     arm.servo_cp(start[:3, 3] + [0.0, 0.0, 0.003])
     arm.hold()

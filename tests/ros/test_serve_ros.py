@@ -132,7 +132,9 @@ class Setup:
         ral.subscriber("/clearfield_sim/ground_truth", String,
                        lambda m: self.truths.append(json.loads(m.data)))
         self.inject = ral.publisher("/clearfield_sim/inject", String, queue_size=5)
-        self.sim = SimRos(roscore, tmp_path, "--bleed-after", "2")
+        # The bleed starts once the app is watching: its closed loop takes the tissue from
+        # the first frame, before any blood (as a surgeon starts supervising before the cut).
+        self.sim = SimRos(roscore, tmp_path, "--bleed-after", "15")
         self.serve = None
         wait_until(lambda: self.truths, 30, "the simulator")
         check = subprocess.run([sys.executable, "-m", "app.cli", "robot", "check",
