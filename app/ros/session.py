@@ -9,6 +9,7 @@ schedule, ticks x 10 ms), so while an execution runs servo_cp goes out at 100 Hz
 
 from __future__ import annotations
 
+import collections
 import time
 
 import numpy as np
@@ -84,6 +85,7 @@ class RosSession:
                                  pipeline=_pipeline(width), hook=wait)
         self.ticks = 0
         self._end_reason: str | None = None
+        self.pose_ages_s: collections.deque = collections.deque(maxlen=60000)  # executing
 
     def _first_frame(self):
         deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S
@@ -111,6 +113,8 @@ class RosSession:
         if self.crtk is not None:
             stamp = self.crtk.newest_stamp_s("measured_cp")
             age_s = self.ral.now_s() - stamp if stamp is not None else float("inf")
+            if self.loop.phase is Phase.EXECUTING:
+                self.pose_ages_s.append(age_s)
             if age_s > ARM_LOST_S:
                 # The supervisor ends the trial as failed with this reason (the loop holds
                 # the arm and closes the valve first); the app stays up.
@@ -134,9 +138,14 @@ class RosSession:
 
     def figures(self) -> dict:
         result = self.loop.last_result
+        ages = np.asarray(self.pose_ages_s, float)
         return {"time_s": self.clock.now_s(),
                 "blood_area_pct": float(result.region.mean() * 100.0) if result else 0.0,
-                "frames": self.camera.received, "proposals": self.loop.metrics.proposals}
+                "frames": self.camera.received, "proposals": self.loop.metrics.proposals,
+                # How old the arm's pose was at each tick of an execution.
+                "measured_cp_age_ms_p99": float(1000 * np.percentile(ages, 99))
+                if len(ages) else None,
+                "measured_cp_age_ms_max": float(1000 * ages.max()) if len(ages) else None}
 
     def metrics(self) -> dict:
         m = self.loop.metrics

@@ -96,8 +96,12 @@ class SimRosNode:
         }
         ral.subscriber(f"{a}/state_command", msgs.StringStamped,
                        lambda m: self._commands.append(("state", m.string)))
-        ral.subscriber(f"{a}/servo_cp", PoseStamped,
-                       lambda m: self._commands.append(("servo_cp", _position(m))))
+        self.servo_arrivals: collections.deque = collections.deque(maxlen=20000)
+
+        def on_servo(message) -> None:
+            self.servo_arrivals.append(time.monotonic())
+            self._commands.append(("servo_cp", _position(message)))
+        ral.subscriber(f"{a}/servo_cp", PoseStamped, on_servo)
         ral.subscriber(f"{a}/move_cp", PoseStamped,
                        lambda m: self._commands.append(("move_cp", _position(m))))
         ral.subscriber(f"{a}/hold", Empty, lambda m: self._commands.append(("hold", None)))
@@ -202,7 +206,19 @@ class SimRosNode:
                 "removed_ml": fluid.removed_ml, "remaining_ml": fluid.present_ml,
                 "max_penetration_mm": self.world.max_penetration_mm,
                 "valve_open": self.world.valve.is_open, "fault": self.fault_reason,
-                "bleeding": self.world.clock.now_s() >= self.bleed_after_s}
+                "bleeding": self.world.clock.now_s() >= self.bleed_after_s,
+                **self.servo_figures()}
+
+    def servo_figures(self) -> dict:
+        """The gaps between servo_cp messages as they arrived, within streams (a pause of
+        over 0.5 s starts a new one): how steadily the client streamed."""
+        arrivals = np.asarray(self.servo_arrivals, float)
+        gaps = np.diff(arrivals) if len(arrivals) > 1 else np.zeros(0)
+        gaps = gaps[gaps < 0.5]
+        return {"servo_cp_count": int(len(arrivals)),
+                "servo_cp_gap_ms_p99": float(1000 * np.percentile(gaps, 99)) if len(gaps)
+                else None,
+                "servo_cp_gap_ms_max": float(1000 * gaps.max()) if len(gaps) else None}
 
     # -- running ----------------------------------------------------------------------------
     def step(self) -> None:

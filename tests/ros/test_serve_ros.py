@@ -74,10 +74,24 @@ def test_a_closed_loop_trial_over_ros(roscore, ral, tmp_path):
         removed_pct = 100.0 * truth["removed_ml"] / truth["injected_ml"]
         trial = api.get("/api/trials").json()[-1]
         events = api.get("/api/events?limit=5000").json()
+        figures = api.get("/api/state").json()["figures"]
+        at = {(e["kind"], e["proposal_id"]): e["at"] for e in events}
+        first_proposal = min(e["at"] for e in events if e["kind"] == "proposal")
+        bled_at = next(t["received_at"] for t in truths if t["injected_ml"] > 0)
+        executions = [at[("executed", p)] - at[("approve", p)] for p in approved
+                      if ("executed", p) in at]
         print(f"ROS end to end: {len(approved)} approvals, removed {removed_pct:.1f} % of "
-              f"{truth['injected_ml']:.1f} mL in {truth['time_s']:.0f} s, metrics "
-              f"{trial['metrics']}")
+              f"{truth['injected_ml']:.1f} mL by {truth['time_s']:.0f} s of the simulator "
+              f"(bleed from 15 s); first blood to first proposal "
+              f"{first_proposal - bled_at:.2f} s; execution (approve to executed) median "
+              f"{sorted(executions)[len(executions) // 2] if executions else float('nan'):.2f}"
+              f" s; servo_cp gap p99 {truth['servo_cp_gap_ms_p99']:.1f} ms (max "
+              f"{truth['servo_cp_gap_ms_max']:.1f}, {truth['servo_cp_count']} setpoints); "
+              f"measured_cp age while executing p99 {figures['measured_cp_age_ms_p99']:.1f} ms "
+              f"(max {figures['measured_cp_age_ms_max']:.1f})")
+        assert truth["servo_cp_count"] > 100  # the arm was driven by a stream of setpoints
         assert approved, "no proposal came"
+        assert trial["status"] in ("running", "done"), trial
         assert all(e["actor"] == "operator" for e in events if e["kind"] == "approve")
         assert not [e for e in events if e["actor"] == "dead-man"]  # watched throughout
         assert removed_pct >= 95.0, (removed_pct, setup.serve.log.read_text()[-3000:])
@@ -130,7 +144,8 @@ class Setup:
 
         self.truths: list[dict] = []
         ral.subscriber("/clearfield_sim/ground_truth", String,
-                       lambda m: self.truths.append(json.loads(m.data)))
+                       lambda m: self.truths.append({**json.loads(m.data),
+                                                     "received_at": time.time()}))
         self.inject = ral.publisher("/clearfield_sim/inject", String, queue_size=5)
         # The bleed starts once the app is watching: its closed loop takes the tissue from
         # the first frame, before any blood (as a surgeon starts supervising before the cut).
@@ -178,6 +193,7 @@ def test_the_arm_node_dying_fails_the_trial_within_half_a_second(setup):
     trial = wait_until(lambda: (t := setup.api.get("/api/trials").json()[-1])["status"]
                        != "running" and t, 5, "the trial to end")
     noticed_s = time.monotonic() - killed
+    print(f"arm node killed: trial failed {noticed_s:.2f} s later (as polled)")
     assert trial["status"] == "failed" and "went silent" in trial["error"], trial
     assert noticed_s < 1.5, noticed_s  # 0.5 s of silence, and the polling's own time
     assert setup.api.get("/api/health").status_code == 200  # the app stays up
@@ -191,8 +207,11 @@ def test_a_frozen_camera_holds_the_arm(setup):
 
     pid = setup.executing()
     setup.inject.publish(String(data="freeze_camera"))
+    frozen = time.monotonic()
     proposal = wait_until(lambda: (p := setup.api.get(f"/api/proposals/{pid}").json())[
         "status"] != "executing" and p, 5, "the execution to end")
+    print(f"frozen camera: execution interrupted {time.monotonic() - frozen:.2f} s after "
+          f"the last frame (as polled)")
     assert proposal["status"] == "interrupted" and "camera" in proposal["reason"], proposal
     state = setup.api.get("/api/state").json()
     assert state["fault"] and "camera" in state["fault"] and state["arm"]["holding"]
@@ -206,8 +225,11 @@ def test_an_arm_in_fault_holds_and_is_recorded(setup):
 
     pid = setup.executing()
     setup.inject.publish(String(data="fault_arm"))
+    faulted = time.monotonic()
     proposal = wait_until(lambda: (p := setup.api.get(f"/api/proposals/{pid}").json())[
         "status"] != "executing" and p, 5, "the execution to end")
+    print(f"arm FAULT: execution interrupted {time.monotonic() - faulted:.2f} s after the "
+          f"injection (as polled)")
     assert proposal["status"] == "interrupted" and "FAULT" in proposal["reason"], proposal
     state = setup.api.get("/api/state").json()
     assert "FAULT" in state["fault"] and state["arm"]["state"] == "FAULT"
@@ -221,8 +243,10 @@ def test_with_no_dashboard_answering_the_dead_man_holds_the_arm(setup):
     proposal = wait_until(lambda: (p := setup.api.get(f"/api/proposals/{pid}").json())[
         "status"] != "executing" and p, 5, "the execution to end")
     held_s = time.monotonic() - left
+    print(f"dashboard dropped: the dead-man held the arm {held_s:.2f} s later (as polled)")
     assert proposal["status"] == "aborted" and proposal["decided_by"] == "dead-man"
-    assert 0.9 < held_s < 2.0, held_s  # the 1 s limit, and the last heartbeat's age
+    # The 1 s limit counts from the last heartbeat, up to 0.25 s before the drop.
+    assert 0.7 < held_s < 2.0, held_s
     aborts = [e for e in setup.api.get("/api/events?limit=5000").json()
               if e["kind"] == "abort"]
     assert aborts and aborts[-1]["actor"] == "dead-man"
