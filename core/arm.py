@@ -5,7 +5,7 @@ Reads return the value and the time it was measured, as the dVRK's own client do
 has no `tick`. Cartesian positions are tip positions in the arm's base frame (the RCM), in
 metres; a straight tool's orientation follows from its position (see core.kinematics), so
 `servo_cp` and `move_cp` take positions. `sim.world.SimArm` implements it on the simulated
-PSM; a dVRK adapter (CRTK over ROS) implements it for hardware.
+PSM; `app.ros.crtk.CrtkArm` implements it over CRTK and ROS 1 for a dVRK.
 """
 
 from __future__ import annotations

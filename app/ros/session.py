@@ -10,6 +10,7 @@ schedule, ticks x 10 ms), so while an execution runs servo_cp goes out at 100 Hz
 from __future__ import annotations
 
 import collections
+import dataclasses
 import time
 
 import numpy as np
@@ -66,13 +67,7 @@ class RosSession:
             self.ral.close()
             raise
         height, width = first.shape
-        calibration = Calibration.load(spec.calibration) if spec.calibration else None
-        if calibration is None:
-            from app.web.session import _calibration
-            calibration = _calibration(None, width, height)
-        elif (calibration.width_px, calibration.height_px) != (width, height):
-            calibration = calibration.scaled(width, height)
-        self.calibration = calibration
+        self.calibration = calibration = self._calibration(width, height)
         depth = None
         if first.has_right and calibration.baseline_mm:
             near, far = calibration.depth_range_mm()
@@ -86,6 +81,29 @@ class RosSession:
         self.ticks = 0
         self._end_reason: str | None = None
         self.pose_ages_s: collections.deque = collections.deque(maxlen=60000)  # executing
+
+    def _calibration(self, width: int, height: int) -> Calibration:
+        """The intrinsics and the baseline from camera_info (the driver's, the newest), the
+        camera-to-arm registration and the workspace from the file; the file's own
+        intrinsics where the driver publishes no camera_info."""
+        from app.ros.devices import info_to_intrinsics
+
+        registration = Calibration.load(self.spec.calibration) if self.spec.calibration \
+            else None
+        left, right = self.camera.info("left"), self.camera.info("right")
+        if left is not None and (left.width, left.height) == (width, height):
+            K, _, _, _ = info_to_intrinsics(left)
+            baseline = info_to_intrinsics(right)[3] if right is not None else None
+            if registration is None:
+                return Calibration(K, width, height, baseline_mm=baseline)
+            return dataclasses.replace(registration, K=K, width_px=width, height_px=height,
+                                       baseline_mm=baseline or registration.baseline_mm)
+        if registration is None:
+            from app.web.session import _calibration
+            return _calibration(None, width, height)
+        if (registration.width_px, registration.height_px) != (width, height):
+            registration = registration.scaled(width, height)
+        return registration
 
     def _first_frame(self):
         deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S

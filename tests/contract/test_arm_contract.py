@@ -1,5 +1,6 @@
-"""The arm port's contract (core.arm.Arm), held by every implementation: the simulated PSM
-behind `sim.world.SimArm` and the in-memory fake (the dVRK adapter joins them)."""
+"""The arm port's contract (core.arm.Arm), held by the in-process arms: the simulated PSM
+behind `sim.world.SimArm` and the in-memory fake. (The CRTK adapter's refusals arrive later,
+as FAULT, not as exceptions: tests/ros/ holds it to CRTK's own semantics.)"""
 
 import numpy as np
 import pybullet

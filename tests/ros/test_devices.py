@@ -74,3 +74,26 @@ def test_the_valve_opens_and_closes_the_simulated_tip(ral, sim_ros):
     wait_until(lambda: truths[-1]["valve_open"] is True, 5, "the valve to open")
     valve.set_open(False)
     wait_until(lambda: truths[-1]["valve_open"] is False, 5, "the valve to close")
+
+
+@pytest.mark.slow
+def test_the_session_takes_intrinsics_from_camera_info_and_the_pose_from_the_file(sim_ros):
+    from app.ros.session import RosSession
+    from app.web.session import SourceSpec, TrialRequest
+    from core.ports import Calibration
+
+    wait_until(lambda: sim_ros.registration.exists(), 30, "the registration file")
+    spec = SourceSpec("ros", None, "none", False, str(sim_ros.registration))
+    session = RosSession(TrialRequest(), spec, 1.0)
+    try:
+        registration = Calibration.load(sim_ros.registration)
+        calibration = session.calibration
+        assert np.allclose(calibration.K, registration.K)  # the driver's, and the same here
+        assert calibration.baseline_mm == pytest.approx(registration.baseline_mm, rel=1e-6)
+        assert np.allclose(calibration.T_base_camera, registration.T_base_camera)
+        assert session.describe()["advisory"] is True and session.arm() is None
+        for _ in range(20):
+            session.tick()
+        assert session.loop.last_frame is not None
+    finally:
+        session.close()
