@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from app.ros.ral import RosUnavailable, ensure_ros
+from tests.app.conftest import wait_for as wait_until  # the same wait for the ROS tests
 
 
 def _ros_or_skip() -> None:
@@ -34,16 +35,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_until(test, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = test()
-        if value:
-            return value
-        time.sleep(0.05)
-    pytest.fail(f"timed out after {timeout_s:g} s waiting for {what}")
 
 
 @pytest.fixture(scope="session")

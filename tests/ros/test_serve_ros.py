@@ -202,16 +202,23 @@ def test_the_arm_node_dying_fails_the_trial_within_half_a_second(setup):
     assert state["phase"] == "DONE" and "went silent" in state["phase_text"]
 
 
-def test_a_frozen_camera_holds_the_arm(setup):
+def execution_after(setup, injection: str) -> dict:
+    """Inject a fault into the simulator mid-execution; the proposal once its execution
+    ended, and how long that took (as polled)."""
     from std_msgs.msg import String
 
     pid = setup.executing()
-    setup.inject.publish(String(data="freeze_camera"))
-    frozen = time.monotonic()
+    setup.inject.publish(String(data=injection))
+    injected = time.monotonic()
     proposal = wait_until(lambda: (p := setup.api.get(f"/api/proposals/{pid}").json())[
         "status"] != "executing" and p, 5, "the execution to end")
-    print(f"frozen camera: execution interrupted {time.monotonic() - frozen:.2f} s after "
-          f"the last frame (as polled)")
+    print(f"{injection}: execution interrupted {time.monotonic() - injected:.2f} s later "
+          f"(as polled)")
+    return proposal
+
+
+def test_a_frozen_camera_holds_the_arm(setup):
+    proposal = execution_after(setup, "freeze_camera")
     assert proposal["status"] == "interrupted" and "camera" in proposal["reason"], proposal
     state = setup.api.get("/api/state").json()
     assert state["fault"] and "camera" in state["fault"] and state["arm"]["holding"]
@@ -221,15 +228,7 @@ def test_a_frozen_camera_holds_the_arm(setup):
 
 
 def test_an_arm_in_fault_holds_and_is_recorded(setup):
-    from std_msgs.msg import String
-
-    pid = setup.executing()
-    setup.inject.publish(String(data="fault_arm"))
-    faulted = time.monotonic()
-    proposal = wait_until(lambda: (p := setup.api.get(f"/api/proposals/{pid}").json())[
-        "status"] != "executing" and p, 5, "the execution to end")
-    print(f"arm FAULT: execution interrupted {time.monotonic() - faulted:.2f} s after the "
-          f"injection (as polled)")
+    proposal = execution_after(setup, "fault_arm")
     assert proposal["status"] == "interrupted" and "FAULT" in proposal["reason"], proposal
     state = setup.api.get("/api/state").json()
     assert "FAULT" in state["fault"] and state["arm"]["state"] == "FAULT"
