@@ -179,7 +179,7 @@ def run(out_dir: Path, seconds: float = SECONDS, clients: int = 10) -> dict:
 
 
 def _print(r: dict) -> None:
-    done = [t for t in r["trials"]]
+    done = r["trials"]
     print(f"Soak: {r['seconds']:.0f} s of real-time closed-loop trials under "
           f"{r['clients_n']} dashboard clients; {len(done)} trials ended")
     print(f"  {'':>18}  {'first minute':>22}  {'last minute':>22}")

@@ -117,6 +117,11 @@ class RosStereoCamera(FrameSource):
         self._index += 1
         return frame
 
+    def rewind(self) -> None:
+        """Let the newest frame be read once more (a caller that only looked at it)."""
+        with self._lock:
+            self._last_stamp = None
+
     @property
     def fps(self) -> float | None:
         return 30.0

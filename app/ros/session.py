@@ -110,7 +110,7 @@ class RosSession:
         while time.monotonic() < deadline:
             frame = self.camera.read()
             if frame is not None:
-                self.camera._last_stamp = None  # the loop reads it again, as its first
+                self.camera.rewind()  # the loop reads it again, as its first
                 return frame
             time.sleep(0.02)
         raise TimeoutError(f"no stereo frame on /{self.spec.camera_namespace}/left|right/"

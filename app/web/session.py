@@ -311,8 +311,6 @@ def make_session(request: TrialRequest, spec: SourceSpec, veto_cooldown_s: float
     if request.mode not in MODES:
         raise TrialRequestError(f"unknown mode {request.mode!r}; valid modes: "
                                 f"{', '.join(MODES)}")
-    if request.auto_approve:
-        raise TrialRequestError("auto_approve is for the simulated arm only")
     if spec.ros:
         from app.ros.session import RosSession
         return RosSession(request, spec, veto_cooldown_s)

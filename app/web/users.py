@@ -162,7 +162,6 @@ class Credentials:
     def __init__(self, operator_token: str, db_path: str | None = None,
                  refresh_s: float = 2.0) -> None:
         self._token = operator_token
-        self._operator = operator_token.encode()
         self.db_path, self.refresh_s = db_path, refresh_s
         self._by_digest: dict[str, str] = {}
         self._cookies: dict[str, str] = {self.cookie_for(OPERATOR): OPERATOR}
@@ -175,7 +174,7 @@ class Credentials:
         if not token:
             return None
         raw = token if isinstance(token, bytes) else token.encode()
-        if hmac.compare_digest(raw, self._operator):
+        if hmac.compare_digest(raw, self._token.encode()):
             return OPERATOR
         return self._by_digest.get(hashlib.sha256(raw).hexdigest())
 
