@@ -54,7 +54,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
         if writer:
             writer.close()
     first = next((i for i, r in enumerate(ready) if r), None)
-    print(f"{len(masks)} frames, flow {config.flow} at x{config.flow_scale:g}; "
+    print(f"{len(masks)} frames, flow {config.flow} on a grid {config.describe_grid()}; "
           + (f"trajectory first ready at frame {first}" if first is not None
              else "no trajectory became ready"))
     if args.masks:
@@ -102,10 +102,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
                          f"{bar.done} frames")
     values = np.array([scores[f] for f in sorted(scores)])
     summary = {"input": str(args.input), "method": args.method, "flow": config.flow,
-               "flow_scale": config.flow_scale, "preset": args.preset,
+               "work_width": config.work_width, "flow_scale": config.flow_scale,
+               "preset": args.preset,
                "mean_iou": float(values.mean()), "median_iou": float(np.median(values)),
                "per_frame": [{"frame": f, "iou": scores[f]} for f in sorted(scores)]}
-    print(f"{args.method} ({config.flow} x{config.flow_scale:g}, {args.preset}) on {len(values)} "
+    print(f"{args.method} ({config.flow} {config.describe_grid()}, {args.preset}) on {len(values)} "
           f"annotated frames: mean IoU {summary['mean_iou']:.3f}, "
           f"median IoU {summary['median_iou']:.3f}")
     if args.json:
@@ -148,8 +149,9 @@ def cmd_sim_export(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_detect(args: argparse.Namespace) -> int:
-    from app.lab.detect_bench import box_plot, run_detection_benchmark, table
+    from app.lab.detect_bench import ALL_SCENES, box_plot, run_detection_benchmark, table
     from sim.scenes import DETECTION_SCENES
+    from sim.scope import MOTION_SCENES
 
     flows = list(FLOW_BACKENDS) if args.flow == "all" else [args.flow]
     if args.frames < 2:
@@ -157,9 +159,10 @@ def cmd_bench_detect(args: argparse.Namespace) -> int:
     config = PipelineConfig.paper() if args.preset == "paper" else PipelineConfig()
     observations = OBSERVATIONS if args.observation == "both" else \
         (config.observation,) if args.observation == "preset" else (args.observation,)
-    runs = len(DETECTION_SCENES) * len(flows) * len(observations)
+    scenes = {"still": DETECTION_SCENES, "motion": MOTION_SCENES, "all": ALL_SCENES}[args.scenes]
+    runs = len(scenes) * len(flows) * len(observations)
     with Progress("bench detect", runs, unit="runs") as bar:
-        result = run_detection_benchmark(flows, config, frames=args.frames,
+        result = run_detection_benchmark(flows, config, frames=args.frames, scenes=scenes,
                                          on_step=lambda _: bar.advance(),
                                          observations=observations)
     print(f"Detection IoU, {result['frames']} frames a scene at 640x480, preset {args.preset}, "
@@ -270,7 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench_commands = bench.add_subparsers(dest="bench_command", required=True)
     bench_detect = bench_commands.add_parser(
         "detect", help="IoU of pipeline and threshold-only detection on the six simulated "
-        "scenes (the paper's Fig. 5)")
+        "scenes (the paper's Fig. 5) and the motion scenes (moving scope, instruments, haze)")
     bench_detect.add_argument("--flow", choices=("all", *FLOW_BACKENDS), default="all")
     bench_detect.add_argument("--preset", choices=("default", "paper"), default="default")
     bench_detect.add_argument("--frames", type=int, default=61,
@@ -280,6 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
                               help="the HMM's evidence: the preset's own (default), the "
                                    "paper's threshold, the learned observation model, or "
                                    "both side by side")
+    bench_detect.add_argument("--scenes", choices=("all", "still", "motion"), default="all",
+                              help="the six still-scope scenes, the motion scenes, or both")
     bench_detect.add_argument("--plot", type=Path, help="write a box plot (PNG)")
     bench_detect.add_argument("--json", action="store_true", help="end with one JSON line")
     bench_detect.set_defaults(func=cmd_bench_detect)

@@ -131,7 +131,7 @@ def peak_rss_mb() -> tuple[float, float, float]:
 def run(out=None) -> dict:
     default = PipelineConfig()
     print(f"== Pipeline.step, ms per frame (median / p95), default config "
-          f"(flow_scale {default.flow_scale:g}, gamma_o {default.hmm.gamma_o:g}), "
+          f"(grid {default.describe_grid()}, gamma_o {default.hmm.gamma_o:g}), "
           "61-frame 'channel' clip x3")
     results: dict = {"pipeline": {}, "planner": {}, "memory": {}}
     header = f"{'input':>8} {'flow':>9} " + " ".join(f"{s:>12}" for s in ("step",) + STAGES) \

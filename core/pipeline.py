@@ -16,6 +16,16 @@ import cv2
 import numpy as np
 
 from core.age import AgeParams, accumulate, pick_points
+from core.egomotion import (
+    IDENTITY,
+    Background,
+    MotionParams,
+    compose,
+    corner_shift,
+    fit_background,
+    residual_flow,
+    warp_map,
+)
 from core.flow import (
     DISParams,
     FlowEstimator,
@@ -26,6 +36,7 @@ from core.flow import (
     texture_strength,
 )
 from core.hmm import HMMFilter, HMMParams, detect
+from core.instruments import InstrumentParams, foreign_instruments
 from core.observation import (
     ObservationParams,
     blood_probability,
@@ -34,7 +45,7 @@ from core.observation import (
     load_model,
 )
 from core.planner import PlannerParams, plan_path, trajectory_ready
-from core.region import RegionParams, blood_region
+from core.region import RegionParams, blood_region, largest_component
 
 __all__ = ["OBSERVATIONS", "FrameResult", "Pipeline", "PipelineConfig"]
 
@@ -55,22 +66,23 @@ def _default_hmm() -> HMMParams:
 class PipelineConfig:
     """Everything Algorithm 1 needs.
 
-    `PipelineConfig.paper()` is the paper's Sec. IV-A setup. The defaults depart from
-    it in three places, each measured on the procedural clips (`python -m bench ablation`:
-    sim.clips seed 5, mean IoU over 4 scenes x 61 frames at 640x480, DIS at 1/4):
-        paper settings (gamma_o 0.45, DIS preset, no texture gate) ........ 0.041
-        + DIS at the working resolution itself (finest_scale 0, stride 4) . 0.262
-        + gamma_o 0.2 (px/frame at 1/4 resolution) ........................ 0.365
-        + texture gate min_texture 4e-4 ................................... 0.582
-    The working resolution stays the paper's 1/4: at 1/2 the planner alone costs more
-    than the 10 ms a frame that 100 frames/s allows, for no better IoU.
+    `PipelineConfig.paper()` is the paper's Sec. IV-A setup. Where the defaults depart from
+    it, and what each departure is worth, measured: `python -m bench ablation` and
+    docs/algorithm.md. In short: DIS at the working resolution itself, gamma_o 0.2, a
+    texture gate, a working grid of a fixed width in pixels (not a fraction of the input),
+    the tissue's own motion removed from the flow (core.egomotion) and instruments found
+    in the image (core.instruments) counted as unobserved.
     """
 
     flow: str = "dis"  # flow backend, one of core.flow.FLOW_BACKENDS
     # DIS's ultrafast preset stops at 1/4 of the image it is given (finest_scale 2),
     # so at 160x120 it sees 40x30: too coarse for a stream 5 px wide. None: backend's own.
     flow_params: FlowParams | None = field(default_factory=_default_flow_params)
-    flow_scale: float = 0.25  # working resolution / input resolution, Sec. IV-A: 1/4
+    # The working grid: `work_width` px wide, the height following the input's aspect, so
+    # a 1080p scope and a 640x480 one see the same field on the same grid (and cost the
+    # same). With work_width None, `flow_scale` of the input instead (Sec. IV-A: 1/4).
+    work_width: int | None = 160
+    flow_scale: float | None = None
     # Beyond the paper: pixels whose texture cannot constrain flow (structure-tensor min
     # eigenvalue below this, core.flow.texture_strength) count as unobserved this frame;
     # dark, noisy tissue otherwise reads as motion. 0 = off (the paper). With learned
@@ -82,19 +94,41 @@ class PipelineConfig:
     # P(blood | flow, colour, texture) as soft evidence (its detections are q > 0.5).
     observation: str = "threshold"
     observation_params: ObservationParams = field(default_factory=ObservationParams)
+    motion: MotionParams = field(default_factory=MotionParams)  # beyond the paper
+    instruments: InstrumentParams = field(default_factory=InstrumentParams)  # beyond the paper
     region: RegionParams = field(default_factory=RegionParams)
     age: AgeParams = field(default_factory=AgeParams)
     planner: PlannerParams = field(default_factory=PlannerParams)
 
     def __post_init__(self) -> None:
         check_flow_params(self.flow, self.flow_params)
-        if not 0.0 < self.flow_scale <= 1.0:
+        if (self.work_width is None) == (self.flow_scale is None):
+            raise ValueError("set exactly one of work_width (px) and flow_scale (a fraction "
+                             f"of the input), got {self.work_width} and {self.flow_scale}")
+        if self.work_width is not None and not (isinstance(self.work_width, int)
+                                                and self.work_width >= 8):
+            raise ValueError(f"work_width must be an integer >= 8 px, got {self.work_width!r}")
+        if self.flow_scale is not None and not 0.0 < self.flow_scale <= 1.0:
             raise ValueError(f"flow_scale must lie in (0, 1], got {self.flow_scale}")
         if not self.min_texture >= 0.0:
             raise ValueError(f"min_texture must be >= 0, got {self.min_texture}")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got "
                              f"{self.observation!r}")
+
+    def working_shape(self, input_shape: tuple[int, int]) -> tuple[int, int]:
+        """(h, w) of the working grid for an (H, W) input: work_width wide (never wider
+        than the input), or flow_scale of it."""
+        big_h, big_w = input_shape
+        if self.work_width is not None:
+            w = min(self.work_width, big_w)
+            return max(1, round(big_h * w / big_w)), w
+        return round(big_h * self.flow_scale), round(big_w * self.flow_scale)
+
+    def describe_grid(self) -> str:
+        """The working grid in words: "160 px wide" or "x0.25"."""
+        return f"{self.work_width} px wide" if self.work_width is not None \
+            else f"x{self.flow_scale:g}"
 
     def with_flow(self, flow: str, params: FlowParams | None = None) -> PipelineConfig:
         """This configuration with another flow backend: `params`, else this one's own
@@ -106,11 +140,13 @@ class PipelineConfig:
     @classmethod
     def paper(cls, flow: str = "dis") -> PipelineConfig:
         """The paper's exact parameters (Sec. IV-A): 1/4 working resolution, gamma_o 0.45,
-        the HMM, region and planner defaults. Its CNN flow (Teney & Hebert) is not
-        available offline; `flow` picks the backend that stands in for it."""
-        return cls(flow=flow, flow_params=None, flow_scale=0.25, min_texture=0.0,
-                   hmm=HMMParams(), region=RegionParams(), age=AgeParams(),
-                   planner=PlannerParams())
+        the HMM, region and planner defaults, a still scope, no instrument but its own.
+        Its CNN flow (Teney & Hebert) is not available offline; `flow` picks the backend
+        that stands in for it."""
+        return cls(flow=flow, flow_params=None, work_width=None, flow_scale=0.25,
+                   min_texture=0.0, hmm=HMMParams(), motion=MotionParams(enabled=False),
+                   instruments=InstrumentParams(enabled=False), region=RegionParams(),
+                   age=AgeParams(), planner=PlannerParams())
 
 
 @dataclass(frozen=True)
@@ -129,6 +165,12 @@ class FrameResult:
         trajectory: int64 (N, 2) (row, col) input pixels from start to end; (0, 2) if none.
         ready: whether the trajectory is long enough to execute (> gamma_T moves).
         timings_ms: wall time of each stage of this step, milliseconds.
+        background: the tissue's motion since the last frame (core.egomotion), or None
+            before the flow has two frames.
+        hidden: bool (h, w) working pixels unobserved this frame: instruments found in the
+            image and the caller's `ignore`, at flow resolution.
+        flow: float32 (h, w, 2) the flow the evidence read, relative to the tissue and on
+            this frame's grid, or None before the flow has two frames.
     """
 
     probability: np.ndarray
@@ -141,6 +183,9 @@ class FrameResult:
     trajectory: np.ndarray
     ready: bool
     timings_ms: dict[str, float]
+    background: Background | None = None
+    hidden: np.ndarray | None = None
+    flow: np.ndarray | None = None
 
 
 class Pipeline:
@@ -169,6 +214,8 @@ class Pipeline:
         self._frames: deque[np.ndarray] = deque(maxlen=self._flow.num_frames)
         self._filter.reset()
         self._age: np.ndarray | None = None
+        self._hidden_before: np.ndarray | None = None
+        self._pending = IDENTITY.copy()  # tissue motion the state has not been carried by
         self._input_shape: tuple[int, int] | None = None
         self._work_shape: tuple[int, int] | None = None
 
@@ -186,10 +233,10 @@ class Pipeline:
         if self._input_shape is not None and shape != self._input_shape:
             raise ValueError(f"frame size changed from {self._input_shape} to {shape} mid-stream; "
                              "call reset() before a stream of another size")
-        work = (round(shape[0] * self.config.flow_scale), round(shape[1] * self.config.flow_scale))
+        work = self.config.working_shape(shape)
         if min(work) < 8:
-            raise ValueError(f"a {shape} frame at flow_scale {self.config.flow_scale} gives a "
-                             f"{work} working image; it needs at least 8 px a side")
+            raise ValueError(f"a {shape} frame on a working grid {self.config.describe_grid()} "
+                             f"gives a {work} working image; it needs at least 8 px a side")
         if ignore is not None and (ignore.shape != shape or ignore.dtype != bool):
             raise ValueError(f"ignore must be a bool {shape} mask like the frame, got "
                              f"{ignore.dtype} {ignore.shape}")
@@ -203,7 +250,7 @@ class Pipeline:
             ignore: optional bool (H, W) pixels to ignore this frame (a moving instrument,
                 Sec. III-A). They get no detection: the filter treats them as unobserved
                 and they keep their last probability, neither confirming nor clearing
-                blood there.
+                blood there. Instruments found in the image are added to them.
 
         Returns:
             The frame's FrameResult. Until the flow backend has its l frames, the
@@ -213,62 +260,107 @@ class Pipeline:
         cfg, timings = self.config, {}
         tic = time.perf_counter()
         h, w = self._work_shape
-        gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-        small = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA) if (h, w) != gray.shape \
-            else gray
-        self._frames.append(small)
+        # Down to the working grid first, in colour, then grey: the grey of an area mean
+        # is the area mean of the grey, and at 1080p this costs a fifth of the other order.
+        colour = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA) \
+            if (h, w) != frame.shape[:2] else frame
+        self._frames.append(cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY))
         tic = _lap(timings, "resize", tic)
 
         if self._age is None:
             self._age = np.zeros((h, w), np.int32)
+        hidden = foreign_instruments(colour, cfg.instruments)
+        if ignore is not None and ignore.any():
+            # A working pixel is hidden if any of the input pixels it covers is.
+            hidden |= cv2.resize(ignore.view(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
+        # The flow spans two frames: an instrument that moved corrupts it at both places.
+        hidden_now, hidden_before = hidden, self._hidden_before
+        self._hidden_before = hidden_now
+        if hidden_before is not None:
+            hidden = hidden | hidden_before
+        tic = _lap(timings, "instruments", tic)
         if len(self._frames) < self._flow.num_frames:
             prob = np.full((h, w), cfg.hmm.p_initial, np.float32)
-            return self._result(prob, np.zeros((h, w), bool), None, None, timings)
+            return self._result(prob, np.zeros((h, w), bool), None, None, timings,
+                                hidden=hidden)
 
         flow = self._flow.estimate(list(self._frames))
         tic = _lap(timings, "flow", tic)
         texture = None
         if cfg.min_texture > 0 or self._observer is not None:
             texture = texture_strength(self._frames[-1])
+        flow, background, observed = self._compensate(flow, texture, hidden)
+        tic = _lap(timings, "motion", tic)
         if self._observer is None:
             z = detect(flow_magnitude(flow), cfg.hmm.gamma_o)
         else:
-            colour = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA) \
-                if (h, w) != gray.shape else frame
             feats = features(flow, self._frames[-1], self._frames[-2], colour, texture)
             q = blood_probability(feats, self._observer)
             evidence = likelihoods(q, self._observer, cfg.observation_params)
             z = q > 0.5
             tic = _lap(timings, "observation", tic)
-        observed = None
         if cfg.min_texture > 0 and (self._observer is None
                                     or cfg.observation_params.texture_gate):
-            observed = texture >= cfg.min_texture
-        if ignore is not None and ignore.any():
-            # A working pixel is hidden if any of the input pixels it covers is.
-            hidden = cv2.resize(ignore.astype(np.uint8) * 255, (w, h),
-                                interpolation=cv2.INTER_AREA) > 0
-            observed = ~hidden if observed is None else observed & ~hidden
-        if observed is not None:
-            z &= observed
+            observed &= texture >= cfg.min_texture
+        z &= observed
         if self._observer is None:
             prob = self._filter.step(z, observed)
         else:
             prob = self._filter.step_soft(*evidence, observed)
         tic = _lap(timings, "hmm", tic)
-        region = blood_region(prob, cfg.region)
+        region = blood_region(prob, cfg.region, hidden)
         tic = _lap(timings, "region", tic)
         if region is None:
-            return self._result(prob, z, None, None, timings)
+            return self._result(prob, z, None, None, timings, background, hidden, flow)
         self._age = accumulate(self._age, region)
-        points = pick_points(self._age, region, cfg.age)
+        # An instrument across the stream may leave the region in pieces: the path stays
+        # in the largest one, off the instrument.
+        reachable = largest_component(region & ~hidden, cfg.region.connectivity) \
+            if hidden.any() else region
+        points = pick_points(self._age, reachable, cfg.age)
         tic = _lap(timings, "age", tic)
-        path = plan_path(region, *points, cfg.planner) if points else np.zeros((0, 2), np.int64)
+        path = plan_path(reachable, *points, cfg.planner) if points \
+            else np.zeros((0, 2), np.int64)
         _lap(timings, "plan", tic)
-        return self._result(prob, z, region, path, timings)
+        return self._result(prob, z, region, path, timings, background, hidden, flow)
+
+    def _compensate(self, flow: np.ndarray, texture: np.ndarray | None, hidden: np.ndarray
+                    ) -> tuple[np.ndarray, Background, np.ndarray]:
+        """The tissue's motion out of the flow, the filter's state carried with the tissue.
+
+        Returns the flow relative to the tissue on this frame's grid, the background, and
+        the pixels observed this frame. The flow is defined on last frame's pixels; the
+        fit uses those believed clear, textured and not hidden. A fit that is not reliable
+        (the view jumped) leaves the state where it was and observes nothing this frame.
+        """
+        cfg = self.config
+        usable = ~hidden
+        if self._filter.prob is not None:
+            usable &= self._filter.prob < 0.5
+        if texture is not None and cfg.min_texture > 0:
+            usable &= texture >= cfg.min_texture
+        background = fit_background(flow, usable, cfg.motion)
+        if not background.reliable:
+            return np.zeros_like(flow), background, np.zeros(hidden.shape, bool)
+        observed = ~hidden
+        if not background.moving:
+            return flow, background, observed
+        flow = residual_flow(flow, background)
+        # The state lags the tissue by the motion not yet carried (under carry_px).
+        self._pending = compose(background.M, self._pending)
+        if corner_shift(self._pending, hidden.shape) > cfg.motion.carry_px:
+            M, self._pending = self._pending, IDENTITY.copy()
+            flow = warp_map(flow, background.M, 0.0)
+            observed &= warp_map(np.ones(hidden.shape, np.float32), M, 0.0) > 0.999
+            if self._filter.prob is not None:
+                self._filter.prob = warp_map(self._filter.prob, M, cfg.hmm.p_initial)
+            self._age = warp_map(self._age, M, 0, nearest=True)
+        return flow, background, observed
 
     def _result(self, prob: np.ndarray, z: np.ndarray, region: np.ndarray | None,
-                path: np.ndarray | None, timings: dict[str, float]) -> FrameResult:
+                path: np.ndarray | None, timings: dict[str, float],
+                background: Background | None = None, hidden: np.ndarray | None = None,
+                flow: np.ndarray | None = None) -> FrameResult:
         (h, w), (big_h, big_w) = self._work_shape, self._input_shape
         if region is None:
             region = np.zeros((h, w), bool)
@@ -284,7 +376,8 @@ class Pipeline:
         end = tuple(int(v) for v in trajectory[-1]) if len(trajectory) else None
         return FrameResult(probability=prob, detections=z, region=region, mask=mask,
                            age=self._age.copy(), start=start, end=end, trajectory=trajectory,
-                           ready=ready, timings_ms=timings)
+                           ready=ready, timings_ms=timings, background=background,
+                           hidden=hidden, flow=flow)
 
     def to_input_pixels(self, pixels: np.ndarray) -> np.ndarray:
         """(N, 2) working-resolution (row, col) pixels to the input pixels at their centres

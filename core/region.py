@@ -44,12 +44,17 @@ def largest_component(mask: np.ndarray, connectivity: int = 8) -> np.ndarray:
     return labels == biggest
 
 
-def blood_region(prob: np.ndarray, params: RegionParams = RegionParams()) -> np.ndarray | None:
+def blood_region(prob: np.ndarray, params: RegionParams = RegionParams(),
+                 occluded: np.ndarray | None = None) -> np.ndarray | None:
     """B_t: the largest connected blood region of a probability map.
 
     Args:
         prob: float (h, w) posterior probabilities in [0, 1].
         params: region parameters.
+        occluded: optional bool (h, w) pixels hidden this frame (an instrument lying
+            across the stream). Beyond the paper: they join the blood on either side
+            into one region, as the stream runs on under the instrument; one is in the
+            region itself only if its own (held) posterior says blood.
 
     Returns:
         bool (h, w) mask of the region, or None when no region reaches gamma_B pixels
@@ -66,8 +71,18 @@ def blood_region(prob: np.ndarray, params: RegionParams = RegionParams()) -> np.
     binary = (prob > params.threshold).astype(np.uint8)
     # Dilate then erode once each (a closing), as Sec. III-C orders them. OpenCV
     # pads erosion with the maximum, so blood touching the border stays.
-    binary = cv2.erode(cv2.dilate(binary, _KERNEL), _KERNEL)
-    region = largest_component(binary.astype(bool), params.connectivity)
+    binary = cv2.erode(cv2.dilate(binary, _KERNEL), _KERNEL).view(bool)
+    if occluded is None or not occluded.any():
+        region = largest_component(binary, params.connectivity)
+    else:
+        if occluded.shape != prob.shape:
+            raise ValueError(f"occluded {occluded.shape} and the probability map "
+                             f"{prob.shape} differ in shape")
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(
+            (binary | occluded).view(np.uint8), connectivity=params.connectivity)
+        blood = np.bincount(labels[binary], minlength=n)  # blood pixels per component
+        blood[0] = 0
+        region = (labels == int(np.argmax(blood))) & binary if blood.max() else binary & False
     if int(region.sum()) < params.gamma_b:
         return None
     return region

@@ -39,8 +39,16 @@ OPAQUE_MM = 0.6  # blood of this depth has unit optical thickness (dark red)
 _H_STEPS = 64.0  # lookup-table steps per unit optical thickness (up to 4: opaque)
 _H = (np.arange(256, dtype=np.float32) + 0.5) / _H_STEPS
 _H[0] = 0.0  # no blood: nothing absorbed
-_TRANSMIT_LUT = np.exp(-ABSORB_BGR[None, :] * _H[:, None]).reshape(256, 1, 3)
-_SCATTER_LUT = (SCATTER_BGR[None, :] * (1.0 - np.exp(-2.5 * _H[:, None]))).reshape(256, 1, 3)
+
+
+def _blood_luts(tone: float) -> tuple[np.ndarray, np.ndarray]:
+    """Beer-Lambert transmission and back-scatter tables of blood of a tone (Scene.blood_tone)."""
+    absorb = ABSORB_BGR * np.array([1.0, 1.0, np.exp(-0.5 * tone)], np.float32)
+    scatter = SCATTER_BGR * np.array([1.0, 1.0, np.exp(0.5 * tone)], np.float32)
+    transmit = np.exp(-absorb[None, :] * _H[:, None]).reshape(256, 1, 3)
+    return transmit, (scatter[None, :] * (1.0 - np.exp(-2.5 * _H[:, None]))).reshape(256, 1, 3)
+
+
 _HIGHLIGHT_LUT = np.exp(-6.0 * _H).astype(np.float32)  # tissue highlights seen through blood
 
 
@@ -137,6 +145,7 @@ class Endoscope:
         self.left = _cast(Camera(self.intrinsics, (size_x / 2, size_y / 2, z)), terrain_mm,
                           scene.cell_mm)
         self.baseline_mm = baseline_mm
+        self._luts = _blood_luts(scene.blood_tone)
         self._right: View | None = None
         rng = np.random.default_rng([seed, 29])
         self._rng_texture = np.random.default_rng([seed, 31])
@@ -211,7 +220,8 @@ class Endoscope:
             "surface_per_px2": cv2.merge(
                 [(self._layers["surface_scale"] / px_per_mm_half).astype(np.float32)] * 2),
             "floor": sample(self._layers["floor"]), "spots": spots,
-            "spots3": cv2.merge([spots] * 3), "vignette3": cv2.merge([vignette] * 3),
+            "spots3": cv2.merge([spots] * 3),
+            "vignette3": cv2.merge([vignette * np.float32(g) for g in light.white_balance]),
             "surface_maps": tuple(m.astype(np.float32) for m in surface_maps), "tools": tools}
 
     def _tools(self, view: View):
@@ -313,8 +323,8 @@ class Endoscope:
         # Beer-Lambert through lookup tables on the quantised optical thickness h.
         h8 = np.minimum(h * _H_STEPS, 255.0).astype(np.uint8)
         h8_3 = cv2.merge([h8] * 3)
-        transmitted = cv2.LUT(h8_3, _TRANSMIT_LUT)
-        scattered = cv2.LUT(h8_3, _SCATTER_LUT)
+        transmitted = cv2.LUT(h8_3, self._luts[0])
+        scattered = cv2.LUT(h8_3, self._luts[1])
         highlight = cv2.LUT(h8, _HIGHLIGHT_LUT) * static["spots"] * np.float32(g2)
         sheen = present * (0.16 * np.maximum(wave, 0.0) ** 2 + 2.5 * surface[..., 1])
         light = cv2.merge([highlight + sheen * np.float32(g2)] * 3)

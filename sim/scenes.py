@@ -47,6 +47,7 @@ class Lighting:
     falloff: float = 1.4  # vignetting, in half-diagonals (smaller: darker corners)
     noise_sigma: float = 2.5  # sensor noise, grey levels
     flicker: float = 1.0  # scale of the auto-exposure flicker
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)  # gains on B, G, R
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,9 @@ class Scene:
     stains: tuple[int, int] = (3, 6)  # dried stains (on the blood's path, elsewhere)
     instruments: tuple[Instrument, ...] = ()
     camera_height_mm: float = 100.0  # scope tip above the field's z = 0
+    # The blood's hue: 0 the simulator's own, towards +1 bright (oxygenated, arterial),
+    # towards -1 dark (venous); it scales the red channel's absorption and scatter.
+    blood_tone: float = 0.0
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -1,6 +1,8 @@
 """The detection benchmark (the paper's Fig. 5): IoU of the pipeline against threshold-only
-detection on the six simulated detection scenes, per flow backend and per kind of HMM
-evidence (the paper's threshold, or the learned observation model of core.observation)."""
+detection on the six simulated detection scenes (a still scope) and the motion scenes of
+sim.scope (a moving scope, foreign instruments, smoke and fog), per flow backend and per
+kind of HMM evidence (the paper's threshold, or the learned observation model of
+core.observation)."""
 
 from __future__ import annotations
 
@@ -14,16 +16,22 @@ from app.lab.evaluation import METHODS, score_stream
 from core import PipelineConfig
 from sim.field import SurgicalField
 from sim.scenes import DETECTION_SCENES
+from sim.scope import MOTION_SCENES, motion_frames
 
-__all__ = ["BENCH_FRAMES", "BENCH_SEEDS", "box_plot", "run_detection_benchmark", "table",
-           "variant"]
+__all__ = ["ALL_SCENES", "BENCH_FRAMES", "BENCH_SEEDS", "box_plot", "run_detection_benchmark",
+           "scene_frames", "table", "variant"]
 
 BENCH_FRAMES = 61  # as the paper's simulated scenes
-BENCH_SEEDS = {name: 1000 + i for i, name in enumerate(DETECTION_SCENES)}  # fixed, not tuned on
+ALL_SCENES = DETECTION_SCENES + MOTION_SCENES  # still scope, then moving things
+# Fixed, never tuned on: the still scenes' as they always were, the motion scenes' apart.
+BENCH_SEEDS = {name: 1000 + i for i, name in enumerate(DETECTION_SCENES)} \
+    | {name: 2000 + i for i, name in enumerate(MOTION_SCENES)}
 
 
 def scene_frames(scene: str, frames: int = BENCH_FRAMES) -> tuple[list, dict]:
     """The scene's benchmark sequence: (images, {frame: truth mask})."""
+    if scene in MOTION_SCENES:
+        return motion_frames(scene, frames, seed=BENCH_SEEDS[scene])
     field = SurgicalField(scene, seed=BENCH_SEEDS[scene])
     images, truth = [], {}
     for t in range(frames):
@@ -39,7 +47,7 @@ def variant(flow: str, observation: str) -> str:
 
 
 def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None = None,
-                            scenes: Sequence[str] = DETECTION_SCENES,
+                            scenes: Sequence[str] = ALL_SCENES,
                             frames: int = BENCH_FRAMES,
                             on_step: Callable[[str], None] | None = None,
                             observations: Sequence[str] = ("threshold",)) -> dict:
@@ -79,7 +87,7 @@ def _label(row: dict) -> str:
 
 def table(rows: list[dict]) -> str:
     """A readable table: one line per scene and backend, pipeline and threshold side by side,
-    then the mean over scenes per backend."""
+    then the mean over the still scenes, the motion scenes and all, per backend."""
     index = {(r["scene"], _label(r), r["method"]): r for r in rows}
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
     flows = list(dict.fromkeys(_label(r) for r in rows))
@@ -90,11 +98,32 @@ def table(rows: list[dict]) -> str:
             p, t = index[(scene, flow, "pipeline")], index[(scene, flow, "threshold")]
             lines.append(f"{scene:>15} {flow:>16} {p['mean_iou']:12.3f} / {p['median_iou']:.3f}"
                          f" {t['mean_iou']:12.3f} / {t['median_iou']:.3f}")
-    for flow in flows:
-        p = np.mean([index[(s, flow, "pipeline")]["mean_iou"] for s in scenes])
-        t = np.mean([index[(s, flow, "threshold")]["mean_iou"] for s in scenes])
-        lines.append(f"{'all scenes':>15} {flow:>16} {p:12.3f}{'':8} {t:12.3f}")
+    still = [s for s in scenes if s in DETECTION_SCENES]
+    moving = [s for s in scenes if s in MOTION_SCENES]
+    groups = {"still scenes": still, "motion scenes": moving}
+    if still and moving:
+        groups["all scenes"] = scenes
+    for label, group in groups.items():
+        if not group:
+            continue
+        for flow in flows:
+            p = np.mean([index[(s, flow, "pipeline")]["mean_iou"] for s in group])
+            t = np.mean([index[(s, flow, "threshold")]["mean_iou"] for s in group])
+            lines.append(f"{label:>15} {flow:>16} {p:12.3f}{'':8} {t:12.3f}")
     return "\n".join(lines)
+
+
+def group_means(rows: list[dict]) -> dict:
+    """{"still"|"motion"|"all": {variant: {method: mean of the scenes' mean IoU}}}."""
+    out: dict = {}
+    for group, names in (("still", DETECTION_SCENES), ("motion", MOTION_SCENES),
+                         ("all", ALL_SCENES)):
+        picked = [r for r in rows if r["scene"] in names]
+        for r in picked:
+            out.setdefault(group, {}).setdefault(_label(r), {}).setdefault(r["method"], [])
+            out[group][_label(r)][r["method"]].append(r["mean_iou"])
+    return {g: {v: {m: float(np.mean(x)) for m, x in ms.items()} for v, ms in vs.items()}
+            for g, vs in out.items()}
 
 
 def box_plot(result: dict, path) -> None:

@@ -17,10 +17,9 @@ INJECTIONS = ("top-left", "top-right", "bottom-left", "bottom-right")
 # Table I: liquid suctioned %, time to react s, time to execute s (means of ten trials).
 PAPER_TABLE_I = {"top-left": (96.7, 4.1, 45.3), "top-right": (93.6, 2.6, 47.4),
                  "bottom-left": (96.1, 4.7, 23.9), "bottom-right": (96.8, 6.4, 38.1)}
-# The benchmark renders at 320x240 with the flow at 1/2 of it: the detector works on the
-# same 160x120 grid as the default config at 640x480, for a quarter of the rendering.
-BENCH_CONFIG = TrialConfig(width=320, height=240,
-                           pipeline=dataclasses.replace(PipelineConfig(), flow_scale=0.5))
+# The benchmark renders at 320x240: the detector works on the same 160x120 grid as at
+# 640x480 (PipelineConfig.work_width), for a quarter of the rendering.
+BENCH_CONFIG = TrialConfig(width=320, height=240, pipeline=PipelineConfig())
 COLUMNS = ("liquid_suctioned_pct", "liquid_remaining_pct", "time_to_react_s", "time_to_execute_s",
            "max_penetration_mm", "path_length_mm")
 

@@ -184,11 +184,11 @@ def _cmd_observation(args: argparse.Namespace) -> int:
     command = "clearfield " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else \
         "clearfield train observation " + shlex.join(
             [f"--seed={args.seed}", f"--sequences={args.sequences}", f"--frames={args.frames}",
-             f"--out={args.out}"])
+             f"--out={args.out}"] + (["--no-colour"] if args.no_colour else []))
     meta = train_observation(args.out, seed=args.seed, sequences=args.sequences,
                              frames=args.frames, iterations=args.iterations,
                              hidden=args.hidden, width=args.width, height=args.height,
-                             command=command, commit=_commit())
+                             command=command, commit=_commit(), colour=not args.no_colour)
     val = meta["validation"]
     print(f"{meta['training_samples']} pixels, {meta['iterations']} steps in "
           f"{meta['seconds']:.0f} s; validation cross-entropy {val['cross_entropy']:.4f}, "
@@ -209,6 +209,8 @@ def _add_observation(models) -> None:
     p.add_argument("--hidden", type=int, default=16, help="hidden units")
     p.add_argument("--width", type=int, default=640, help="simulated frame width, px")
     p.add_argument("--height", type=int, default=480, help="simulated frame height, px")
+    p.add_argument("--no-colour", action="store_true",
+                   help="leave the colour features out (their weights held at zero)")
     p.add_argument("--out", type=Path, default=SHIPPED_OBSERVATION,
                    help=f"weights file (default: the shipped {SHIPPED_OBSERVATION.name})")
     p.set_defaults(func=_cmd_observation)

@@ -8,7 +8,6 @@ way, one control period at a time, and reads them through the same few methods.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, get_args
@@ -29,7 +28,6 @@ TICK_S = 0.01  # one control period
 TRIAL_SCENES = ("cavity",)  # the scenes built for suction trials (the paper's cavity)
 ArmName = Literal["sim", "ros", "none"]
 ARMS: tuple[str, ...] = get_args(ArmName)
-WORKING_WIDTH_PX = 160  # the detector's grid, whatever the input size (as the benchmarks)
 
 
 class TrialRequestError(ValueError):
@@ -69,11 +67,7 @@ class TrialRequest:
                            # A surgeon takes time to decide: the trial waits longer for
                            # progress than the benchmark's automatic approvals need.
                            stall_s=60.0, max_duration_s=900.0,
-                           pipeline=_pipeline(self.width))
-
-
-def _pipeline(width_px: int) -> PipelineConfig:
-    return dataclasses.replace(PipelineConfig(), flow_scale=WORKING_WIDTH_PX / width_px)
+                           pipeline=PipelineConfig())
 
 
 @dataclass(frozen=True)
@@ -233,7 +227,7 @@ class VideoSession:
             depth = StereoDepth(self.calibration.camera, self.calibration.baseline_mm)
         config = LoopConfig(mode=request.mode, veto_cooldown_s=veto_cooldown_s)
         self.loop = AutonomyLoop(self.frames, self.calibration, self.clock, depth=depth,
-                                 config=config, pipeline=_pipeline(width), hook=wait)
+                                 config=config, pipeline=PipelineConfig(), hook=wait)
         self._end_reason: str | None = None
 
     @property

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
+from app.lab.detect_bench import ALL_SCENES
 from sim.clips import ClipSpec, make_clip, write_clip
 
 
@@ -170,7 +171,8 @@ def test_bench_detect_json_and_plot(tmp_path, capsys):
                          "--json"], capsys)
     assert code == 0
     rows = json.loads(text.strip().splitlines()[-1])["rows"]
-    assert len(rows) == 6 * 2  # six scenes, pipeline and threshold
+    assert len(rows) == len(ALL_SCENES) * 2  # still and motion scenes, pipeline and threshold
+    assert [r["scene"] for r in rows[::2]] == list(ALL_SCENES)
     assert {r["method"] for r in rows} == {"pipeline", "threshold"}
     for r in rows:
         assert {"scene", "flow", "method", "mean_iou", "median_iou"} <= set(r)

@@ -1,19 +1,13 @@
-import cv2
 import numpy as np
 import pytest
 
 import core
 from core import FrameResult, Pipeline, PipelineConfig, iou
 from core.flow import FLOW_BACKENDS
-from tests.mocks.world import BAND, H, W, growing_stream, texture
-
-# The learned backend (core.flow_cnn) bleeds the band's motion into the still background
-# at this small working size (80x60: its coarsest level is 10x8 cells): precision 0.26.
-_CNN_BLEEDS = pytest.mark.xfail(strict=True, reason="cnn flow bleeds at 80x60 (README)")
+from tests.mocks.world import BAND, H, W, growing_stream, texture, tint
 
 
-@pytest.mark.parametrize("flow", [pytest.param(f, marks=_CNN_BLEEDS) if f == "cnn" else f
-                                  for f in FLOW_BACKENDS])
+@pytest.mark.parametrize("flow", FLOW_BACKENDS)
 def test_every_backend_sees_the_flowing_band(flow):
     frames, masks = growing_stream()
     pipeline = Pipeline(PipelineConfig().with_flow(flow))
@@ -30,9 +24,10 @@ def test_flowing_band_is_found_and_a_path_planned_upstream():
     results = [pipeline.step(f) for f in frames]
     last = results[-1]
     assert isinstance(last, FrameResult)
-    assert last.probability.shape == (60, 80) and last.probability.dtype == np.float32
+    # The working grid is 160 px wide whatever the input: 320x240 works at 1/2.
+    assert last.probability.shape == (120, 160) and last.probability.dtype == np.float32
     assert last.mask.shape == (H, W) and last.mask.dtype == bool
-    assert last.age.dtype == np.int32 and last.age.shape == (60, 80)
+    assert last.age.dtype == np.int32 and last.age.shape == (120, 160)
     assert iou(last.mask, masks[-1]) > 0.8
     # The oldest blood is at the left (where the stream came from): the path runs from
     # the newest, downstream end (right) up to it, along the middle of the band.
@@ -40,11 +35,11 @@ def test_flowing_band_is_found_and_a_path_planned_upstream():
     assert last.start[1] > 250 and last.end[1] < 60
     assert np.abs(last.trajectory[:, 0] - 130).max() < 25
     steps = np.abs(np.diff(last.trajectory, axis=0))
-    assert steps.max() <= 4  # 8-connected at 1/4 resolution: at most 4 input pixels a move
+    assert steps.max() <= 2  # 8-connected at 1/2 resolution: at most 2 input pixels a move
 
 
 def test_static_scene_detects_nothing():
-    still = cv2.cvtColor(texture((H, W), 3).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    still = tint(texture((H, W), 3))
     pipeline = Pipeline()
     for _ in range(10):
         result = pipeline.step(still)
@@ -96,7 +91,7 @@ def test_bad_frames_are_refused_with_a_reason():
     with pytest.raises(ValueError, match="uint8"):
         pipeline.step(np.zeros((H, W), np.uint8))
     with pytest.raises(ValueError, match="at least 8 px"):
-        pipeline.step(np.zeros((16, 16, 3), np.uint8))
+        pipeline.step(np.zeros((20, 640, 3), np.uint8))  # 160 px wide: 5 rows
     pipeline.step(np.zeros((H, W, 3), np.uint8))
     with pytest.raises(ValueError, match="size changed"):
         pipeline.step(np.zeros((H + 4, W, 3), np.uint8))
@@ -104,8 +99,12 @@ def test_bad_frames_are_refused_with_a_reason():
         pipeline.step(np.zeros((H, W, 3), np.uint8), ignore=np.zeros((H, W), np.uint8))
     with pytest.raises(ValueError, match="Unknown flow backend"):
         PipelineConfig(flow="raft")
-    with pytest.raises(ValueError, match="flow_scale"):
-        PipelineConfig(flow_scale=0.0)
+    with pytest.raises(ValueError, match="exactly one of work_width"):
+        PipelineConfig(flow_scale=0.5)
+    with pytest.raises(ValueError, match="flow_scale must lie"):
+        PipelineConfig(work_width=None, flow_scale=0.0)
+    with pytest.raises(ValueError, match="work_width must be an integer"):
+        PipelineConfig(work_width=4)
 
 
 def test_public_names():
@@ -124,9 +123,9 @@ def test_with_flow_keeps_or_resets_backend_parameters():
 
 
 def test_texture_gate_leaves_flat_regions_unobserved():
-    # A flat grey field whose brightness flickers: without texture nothing constrains
+    # A flat pink field whose brightness flickers: without texture nothing constrains
     # the flow, so nothing may be detected there, whatever the flow backend says.
-    frames = [np.full((H, W, 3), 120 + 10 * (t % 2), np.uint8) for t in range(8)]
+    frames = [tint(np.full((H, W), 120 + 10 * (t % 2), np.float32)) for t in range(8)]
     pipeline = Pipeline()
     for f in frames:
         result = pipeline.step(f)
@@ -148,14 +147,14 @@ def test_learned_evidence_runs_the_stream_with_the_shipped_model():
         result = pipeline.step(f)
     assert "observation" in result.timings_ms
     p = result.probability
-    assert p.shape == (60, 80) and p.dtype == np.float32 and 0.0 <= p.min() <= p.max() <= 1.0
-    assert result.detections.dtype == bool and result.detections.shape == (60, 80)
+    assert p.shape == (120, 160) and p.dtype == np.float32 and 0.0 <= p.min() <= p.max() <= 1.0
+    assert result.detections.dtype == bool and result.detections.shape == (120, 160)
 
 
 def test_texture_gate_applies_to_learned_evidence_only_when_asked():
     from core.observation import ObservationParams
 
-    frames = [np.full((H, W, 3), 120 + 10 * (t % 2), np.uint8) for t in range(4)]
+    frames = [tint(np.full((H, W), 120 + 10 * (t % 2), np.float32)) for t in range(4)]
     free = Pipeline(PipelineConfig(observation="learned"))
     gated = Pipeline(PipelineConfig(observation="learned",
                                     observation_params=ObservationParams(texture_gate=True)))

@@ -17,9 +17,18 @@ def texture(shape, seed, sigma=2.0):
     return cv2.GaussianBlur(noise, (0, 0), sigma)
 
 
+TISSUE_BGR = (0.45, 0.5, 1.0)  # pink: the pipeline takes grey for an instrument
+BLOOD_BGR = (0.3, 0.3, 1.0)
+
+
+def tint(grey, bgr=TISSUE_BGR):
+    """A float (h, w) grey image coloured as tissue (or blood): uint8 (h, w, 3) BGR."""
+    return np.clip(grey[..., None] * np.array(bgr, np.float32), 0, 255).astype(np.uint8)
+
+
 def growing_stream(frames=30, speed_px=4, front_px_per_frame=10):
-    """A still textured background with a band of texture flowing rightwards whose front
-    advances from the left edge: (BGR frames, the band's masks)."""
+    """A still textured pink background with a band of red texture flowing rightwards whose
+    front advances from the left edge: (BGR frames, the band's masks)."""
     background = texture((H, W), 0)
     flowing = texture((H, W + speed_px * frames), 1)
     out, masks = [], []
@@ -27,8 +36,8 @@ def growing_stream(frames=30, speed_px=4, front_px_per_frame=10):
         mask = np.zeros((H, W), bool)
         mask[BAND, : min(W, 20 + front_px_per_frame * t)] = True
         shifted = flowing[:, speed_px * (frames - t): speed_px * (frames - t) + W]
-        image = np.where(mask, 0.6 * shifted, background)
-        out.append(cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_GRAY2BGR))
+        blood = tint(1.5 * (shifted - 128) + 150, BLOOD_BGR)
+        out.append(np.where(mask[..., None], blood, tint(background)))
         masks.append(mask)
     return out, masks
 

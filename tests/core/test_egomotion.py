@@ -1,0 +1,97 @@
+import cv2
+import numpy as np
+import pytest
+
+from core.egomotion import (
+    IDENTITY,
+    MotionParams,
+    background_flow,
+    compose,
+    corner_shift,
+    fit_background,
+    residual_flow,
+    warp_map,
+)
+
+H, W = 90, 120
+
+
+def affine(angle_deg=0.0, scale=1.0, shift=(0.0, 0.0), centre=(60.0, 45.0)):
+    M = cv2.getRotationMatrix2D(centre, angle_deg, scale)
+    M[:, 2] += shift
+    return M
+
+
+def test_a_pan_roll_and_zoom_are_recovered_despite_a_moving_stream():
+    M = affine(1.5, 1.02, (2.0, -1.0))
+    flow = background_flow(M, (H, W))
+    # A quarter of the view is a stream running its own way: the fit must ignore it.
+    flow[30:52, :, 0] += 3.0
+    bg = fit_background(flow)
+    assert bg.reliable and bg.moving and bg.inliers > 0.7
+    np.testing.assert_allclose(bg.M, M, atol=1e-3)
+    rest = residual_flow(flow, bg)
+    np.testing.assert_allclose(rest[30:52, :, 0], 3.0, atol=1e-2)
+    np.testing.assert_allclose(rest[60:, :], 0.0, atol=1e-2)
+
+
+def test_a_still_view_is_not_moving_and_its_flow_is_not_copied():
+    flow = np.random.default_rng(0).normal(0, 0.005, (H, W, 2)).astype(np.float32)
+    bg = fit_background(flow)
+    assert bg.reliable and not bg.moving
+    assert residual_flow(flow, bg) is flow
+
+
+def test_flow_that_no_affine_explains_is_not_reliable():
+    flow = np.random.default_rng(1).normal(0, 5.0, (H, W, 2)).astype(np.float32)
+    bg = fit_background(flow)
+    assert not bg.reliable and bg.inliers < MotionParams().min_inliers
+
+
+def test_unusable_pixels_do_not_inform_the_fit():
+    flow = background_flow(affine(shift=(1.0, 0.0)), (H, W))
+    usable = np.ones((H, W), bool)
+    flow[:, :70] = (6.0, 6.0)  # most of the view, but excluded (believed blood)
+    usable[:, :70] = False
+    bg = fit_background(flow, usable)
+    np.testing.assert_allclose(bg.M[:, 2], (1.0, 0.0), atol=1e-6)
+
+
+def test_too_few_samples_is_a_still_view():
+    bg = fit_background(np.ones((H, W, 2), np.float32), np.zeros((H, W), bool))
+    assert bg.reliable and not bg.moving and bg.samples == 0
+    np.testing.assert_array_equal(bg.M, IDENTITY)
+
+
+def test_disabled_is_the_identity():
+    bg = fit_background(np.ones((H, W, 2), np.float32), params=MotionParams(enabled=False))
+    assert not bg.moving
+    np.testing.assert_array_equal(bg.M, IDENTITY)
+
+
+def test_warp_carries_a_map_with_the_tissue_and_fills_what_came_into_view():
+    values = np.zeros((H, W), np.float32)
+    values[40:50, 60:70] = 1.0
+    moved = warp_map(values, affine(shift=(5.0, 3.0)), fill=0.25)
+    assert moved[43:53, 65:75].min() == pytest.approx(1.0)
+    assert moved[:3].max() == pytest.approx(0.25) and moved[:, :5].max() == pytest.approx(0.25)
+    counts = np.arange(H * W, dtype=np.int32).reshape(H, W)
+    shifted = warp_map(counts, affine(shift=(2.0, 0.0)), fill=0, nearest=True)
+    assert shifted.dtype == np.int32 and shifted[10, 12] == counts[10, 10]
+
+
+def test_compose_and_corner_shift():
+    a, b = affine(2.0, 1.01, (1.0, 0.0)), affine(-1.0, 0.99, (0.0, 2.0))
+    p = np.array([17.0, 33.0, 1.0])
+    np.testing.assert_allclose(compose(a, b) @ p, a @ np.r_[b @ p, 1.0])
+    assert corner_shift(IDENTITY, (H, W)) == 0.0
+    assert corner_shift(affine(shift=(3.0, 4.0)), (H, W)) == pytest.approx(5.0)
+
+
+def test_bad_input_is_refused():
+    with pytest.raises(ValueError, match=r"\(h, w, 2\)"):
+        fit_background(np.zeros((H, W), np.float32))
+    with pytest.raises(ValueError, match="usable"):
+        fit_background(np.zeros((H, W, 2), np.float32), np.zeros((H, W), np.uint8))
+    with pytest.raises(ValueError, match="min_inliers"):
+        MotionParams(min_inliers=2.0)
