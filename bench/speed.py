@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import tempfile
@@ -15,8 +16,9 @@ from core.flow import FLOW_BACKENDS
 from core.planner import plan_path
 from sim.clips import ClipSpec, make_clip, write_clip
 
-SIZES = ((120, 160), (240, 320), (480, 640))
-STAGES = ("resize", "flow", "hmm", "region", "age", "plan")
+SIZES = ((480, 640), (720, 1280), (1080, 1920))  # the paper's camera is 1920x1080
+STAGES = ("resize", "instruments", "flow", "motion", "observation", "hmm", "region", "age",
+          "plan", "mask")
 
 
 def _stats(values_ms: list[float]) -> tuple[float, float]:
@@ -128,24 +130,47 @@ def peak_rss_mb() -> tuple[float, float, float]:
     return peak_kb / 1024, before_kb / 1024, after_kb / 1024
 
 
+def _configs(default: PipelineConfig) -> dict[str, PipelineConfig]:
+    """The rows of the table: the default, the other evidence, the other flow backends
+    with the default's evidence, and the paper's preset (1/4 of the input)."""
+    other = "threshold" if default.observation == "learned" else "learned"
+    rows = {f"dis+{default.observation}": default,
+            f"dis+{other}": dataclasses.replace(default, observation=other)}
+    rows |= {f"{flow}+{default.observation}": default.with_flow(flow)
+             for flow in FLOW_BACKENDS if flow != "dis"}
+    rows["paper preset"] = PipelineConfig.paper()
+    return rows
+
+
+def _row(label: str, size: str, row: dict) -> str:
+    cells = " ".join(f"{row[s][0]:5.2f}/{row[s][1]:5.2f}" if s in row else f"{'-':>11}"
+                     for s in ("step",) + STAGES)
+    return f"{size:>9} {label:>17} {cells} {1e3 / row['step'][0]:8.0f}"
+
+
 def run(out=None) -> dict:
     default = PipelineConfig()
-    print(f"== Pipeline.step, ms per frame (median / p95), default config "
-          f"(grid {default.describe_grid()}, gamma_o {default.hmm.gamma_o:g}), "
-          "61-frame 'channel' clip x3")
+    print(f"== Pipeline.step, ms per frame (median / p95 over 3 passes of a 61-frame clip), "
+          f"the default config (grid {default.describe_grid()}, {default.observation} "
+          f"evidence) unless named; 'channel' clip (still scope), and the 'pan' motion "
+          f"scene (moving scope) at 1920x1080")
     results: dict = {"pipeline": {}, "planner": {}, "memory": {}}
-    header = f"{'input':>8} {'flow':>9} " + " ".join(f"{s:>12}" for s in ("step",) + STAGES) \
-        + f" {'frames/s':>9}"
-    print(header)
+    print(f"{'input':>9} {'config':>17} " + " ".join(f"{s:>11}" for s in ("step",) + STAGES)
+          + f" {'frames/s':>8}")
     for h, w in SIZES:
         frames = make_clip(ClipSpec("channel", height=h, width=w)).frames
-        for flow in FLOW_BACKENDS:
-            config = default.with_flow(flow)
+        for label, config in _configs(default).items():
+            if label.startswith("cnn") and w > 640:
+                continue  # the CNN's cost does not depend on the input size: 640x480 says it
             row = pipeline_times(frames, config)
-            results["pipeline"][f"{w}x{h}/{flow}"] = row
-            cells = " ".join(f"{row[s][0]:5.2f}/{row[s][1]:5.2f}" if s in row else f"{'-':>12}"
-                             for s in ("step",) + STAGES)
-            print(f"{w}x{h:<4} {flow:>9} {cells} {1e3 / row['step'][0]:9.0f}")
+            results["pipeline"][f"{w}x{h}/{label}"] = row
+            print(_row(label, f"{w}x{h}", row))
+    from sim.scope import motion_frames
+
+    moving = np.stack(motion_frames("pan", 61, seed=2000, width=1920, height=1080)[0])
+    row = pipeline_times(moving, default)
+    results["pipeline"]["1920x1080/pan"] = row
+    print(_row("pan, default", "1920x1080", row))
     print("\n== flow alone at 160x120 (the working resolution of 640x480), ms (median / p95)")
     for label, ms in flow_times().items():
         results.setdefault("flow", {})[label] = ms

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["InstrumentParams", "foreign_instruments", "saturation"]
+__all__ = ["InstrumentParams", "foreign_instruments", "moved_margin", "saturation"]
 
 
 @dataclass(frozen=True)
@@ -28,13 +28,16 @@ class InstrumentParams:
     min_value: float = 0.10  # darker than this (of 255), saturation is noise: never grey
     specular_value: float = 0.94  # this bright in every channel: a highlight, whatever the hue
     margin_px: int = 2  # working pixels grown around what is found
+    # ... and around where an instrument moved since the last frame: the flow smears a
+    # moving edge's motion about half its patch (DIS: 8 px) into the tissue beside it.
+    moved_margin_px: int = 4
     min_area_px: int = 6  # smaller grey specks (noise, a glint) are left alone
 
     def __post_init__(self) -> None:
         for name in ("max_saturation", "min_value", "specular_value"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
-        if self.margin_px < 0 or self.min_area_px < 0:
+        if self.margin_px < 0 or self.min_area_px < 0 or self.moved_margin_px < 0:
             raise ValueError(f"margin_px and min_area_px must be >= 0, got {self.margin_px}, "
                              f"{self.min_area_px}")
 
@@ -86,3 +89,17 @@ def foreign_instruments(colour: np.ndarray,
         size = 2 * params.margin_px + 1
         found = cv2.dilate(found, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
     return found.view(bool)
+
+
+def moved_margin(now: np.ndarray, before: np.ndarray,
+                 params: InstrumentParams = InstrumentParams()) -> np.ndarray:
+    """The band around where instruments moved between two frames, bool (h, w): pixels
+    within `moved_margin_px` of one found in one frame and not the other."""
+    if now.shape != before.shape:
+        raise ValueError(f"the two instrument maps differ in shape: {now.shape}, {before.shape}")
+    moved = (now ^ before).view(np.uint8)
+    if not params.moved_margin_px or not moved.any():
+        return moved.view(bool)
+    size = 2 * params.moved_margin_px + 1
+    return cv2.dilate(moved, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+                      ).view(bool)

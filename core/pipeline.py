@@ -36,7 +36,7 @@ from core.flow import (
     texture_strength,
 )
 from core.hmm import HMMFilter, HMMParams, detect
-from core.instruments import InstrumentParams, foreign_instruments
+from core.instruments import InstrumentParams, foreign_instruments, moved_margin
 from core.observation import (
     ObservationParams,
     blood_probability,
@@ -70,8 +70,9 @@ class PipelineConfig:
     it, and what each departure is worth, measured: `python -m bench ablation` and
     docs/algorithm.md. In short: DIS at the working resolution itself, gamma_o 0.2, a
     texture gate, a working grid of a fixed width in pixels (not a fraction of the input),
-    the tissue's own motion removed from the flow (core.egomotion) and instruments found
-    in the image (core.instruments) counted as unobserved.
+    the tissue's own motion removed from the flow (core.egomotion), instruments found in
+    the image (core.instruments) counted as unobserved, and the HMM's evidence from a
+    learned observation model (core.observation) in place of the threshold.
     """
 
     flow: str = "dis"  # flow backend, one of core.flow.FLOW_BACKENDS
@@ -89,10 +90,10 @@ class PipelineConfig:
     # evidence only if ObservationParams.texture_gate: the model reads texture itself.
     min_texture: float = 4e-4
     hmm: HMMParams = field(default_factory=_default_hmm)  # gamma_o 0.2, Sec. IV-A: 0.45
-    # The HMM's evidence: "threshold", the paper's z = |flow| > gamma_o with eq. (8)'s two
-    # likelihoods; or "learned", beyond the paper, core.observation's per-pixel
-    # P(blood | flow, colour, texture) as soft evidence (its detections are q > 0.5).
-    observation: str = "threshold"
+    # The HMM's evidence: "learned", beyond the paper, core.observation's per-pixel
+    # P(blood | flow, colour, texture) as soft evidence (its detections are q > 0.5); or
+    # "threshold", the paper's z = |flow| > gamma_o with eq. (8)'s two likelihoods.
+    observation: str = "learned"
     observation_params: ObservationParams = field(default_factory=ObservationParams)
     motion: MotionParams = field(default_factory=MotionParams)  # beyond the paper
     instruments: InstrumentParams = field(default_factory=InstrumentParams)  # beyond the paper
@@ -144,7 +145,8 @@ class PipelineConfig:
         Its CNN flow (Teney & Hebert) is not available offline; `flow` picks the backend
         that stands in for it."""
         return cls(flow=flow, flow_params=None, work_width=None, flow_scale=0.25,
-                   min_texture=0.0, hmm=HMMParams(), motion=MotionParams(enabled=False),
+                   min_texture=0.0, hmm=HMMParams(), observation="threshold",
+                   motion=MotionParams(enabled=False),
                    instruments=InstrumentParams(enabled=False), region=RegionParams(),
                    age=AgeParams(), planner=PlannerParams())
 
@@ -273,11 +275,13 @@ class Pipeline:
         if ignore is not None and ignore.any():
             # A working pixel is hidden if any of the input pixels it covers is.
             hidden |= cv2.resize(ignore.view(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
-        # The flow spans two frames: an instrument that moved corrupts it at both places.
+        # The flow spans two frames: an instrument that moved corrupts it at both places,
+        # and the flow smears its motion further (core.instruments.moved_margin).
         hidden_now, hidden_before = hidden, self._hidden_before
         self._hidden_before = hidden_now
         if hidden_before is not None:
-            hidden = hidden | hidden_before
+            hidden = hidden | hidden_before | moved_margin(hidden, hidden_before,
+                                                           cfg.instruments)
         tic = _lap(timings, "instruments", tic)
         if len(self._frames) < self._flow.num_frames:
             prob = np.full((h, w), cfg.hmm.p_initial, np.float32)
@@ -362,12 +366,14 @@ class Pipeline:
                 background: Background | None = None, hidden: np.ndarray | None = None,
                 flow: np.ndarray | None = None) -> FrameResult:
         (h, w), (big_h, big_w) = self._work_shape, self._input_shape
+        tic = time.perf_counter()
         if region is None:
             region = np.zeros((h, w), bool)
             mask = np.zeros((big_h, big_w), bool)
         else:
             mask = cv2.resize(region.view(np.uint8), (big_w, big_h),
                               interpolation=cv2.INTER_NEAREST).view(bool)
+        _lap(timings, "mask", tic)
         if path is None:
             path = np.zeros((0, 2), np.int64)
         trajectory = self.to_input_pixels(path)

@@ -202,8 +202,8 @@ def _add_observation(models) -> None:
     p = models.add_parser("observation", help="the learned observation model "
                           "(PipelineConfig(observation='learned'), --observation learned)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sequences", type=int, default=10,
-                   help="simulated sequences, the last held out (default 10)")
+    p.add_argument("--sequences", type=int, default=24,
+                   help="simulated sequences, the last held out (default 24)")
     p.add_argument("--frames", type=int, default=45, help="frames a sequence (default 45)")
     p.add_argument("--iterations", type=int, default=1500, help="full-batch Adam steps")
     p.add_argument("--hidden", type=int, default=16, help="hidden units")

@@ -9,7 +9,8 @@ and zooming, breathing, drifting or repositioned, sometimes with a grasper, a se
 suction tool or an irrigator's jet crossing it, sometimes through smoke or lens fog.
 Seeds 5000 + 100 * seed + i. One sequence in three starts with a still pool left from
 before (the cavity filled to a random low level and settled), and half of those do not
-bleed at all. Each frame runs through the default Pipeline (its flow, the tissue's
+bleed at all. Each frame runs through the default Pipeline with the paper's threshold
+evidence (so the data do not depend on the weights being replaced: its flow, the tissue's
 motion taken out, instruments found), whose `FrameResult.flow` and the frame give
 core.observation.features exactly as Pipeline.step computes them; pixels the pipeline
 does not observe (instruments) are left out. The label is *flowing* blood: the truth
@@ -112,7 +113,7 @@ def _sequence(seq_seed: int, width: int, height: int, still_pool: bool):
 def collect(seed: int, sequences: int, frames: int, width: int = 640, height: int = 480,
             on_frame=None) -> list[tuple[np.ndarray, np.ndarray]]:
     """(features (n, F), labels bool (n,)) per sequence, as the module docstring says."""
-    config = PipelineConfig()
+    config = dataclasses.replace(PipelineConfig(), observation="threshold")
     h, w = config.working_shape((height, width))
     out = []
     for i in range(sequences):
@@ -206,7 +207,7 @@ def _metrics(model: ObservationModel, x: np.ndarray, y: np.ndarray) -> dict:
             "iou_q_above_half": round(float(inter / max(union, 1)), 4)}
 
 
-def train_observation(out: Path, seed: int = 0, sequences: int = 10, frames: int = 45,
+def train_observation(out: Path, seed: int = 0, sequences: int = 24, frames: int = 45,
                       iterations: int = 1500, hidden: int = 16, width: int = 640,
                       height: int = 480, max_samples: int = 300_000, command: str = "",
                       commit: str = "unknown", colour: bool = True,

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from core.instruments import InstrumentParams, foreign_instruments, saturation
+from core.instruments import InstrumentParams, foreign_instruments, moved_margin, saturation
 
 TISSUE, BLOOD, METAL = (70, 80, 170), (20, 20, 120), (140, 145, 150)
 
@@ -53,3 +53,13 @@ def test_bad_input_is_refused():
         foreign_instruments(np.zeros((10, 10), np.uint8))
     with pytest.raises(ValueError, match="max_saturation"):
         InstrumentParams(max_saturation=1.5)
+
+
+def test_the_band_around_a_moved_instrument_is_hidden_a_still_one_adds_none():
+    before, now = np.zeros((40, 60), bool), np.zeros((40, 60), bool)
+    before[:, 10:16], now[:, 14:20] = True, True
+    band = moved_margin(now, before)
+    assert band[:, 6:24].all() and not band[:, :5].any() and not band[:, 25:].any()
+    assert not moved_margin(now, now).any()
+    with pytest.raises(ValueError, match="differ in shape"):
+        moved_margin(now, before[:20])

@@ -1,9 +1,14 @@
+import dataclasses
+
+import cv2
 import numpy as np
 import pytest
 
 import core
 from core import FrameResult, Pipeline, PipelineConfig, iou
+from core.egomotion import MotionParams
 from core.flow import FLOW_BACKENDS
+from core.instruments import InstrumentParams
 from tests.mocks.world import BAND, H, W, growing_stream, texture, tint
 
 
@@ -126,15 +131,15 @@ def test_texture_gate_leaves_flat_regions_unobserved():
     # A flat pink field whose brightness flickers: without texture nothing constrains
     # the flow, so nothing may be detected there, whatever the flow backend says.
     frames = [tint(np.full((H, W), 120 + 10 * (t % 2), np.float32)) for t in range(8)]
-    pipeline = Pipeline()
+    pipeline = Pipeline(PipelineConfig(observation="threshold"))
     for f in frames:
         result = pipeline.step(f)
     assert not result.detections.any()
     np.testing.assert_allclose(result.probability, PipelineConfig().hmm.p_initial)
 
 
-def test_threshold_evidence_is_the_default_and_unknown_evidence_is_refused():
-    assert PipelineConfig().observation == "threshold"
+def test_learned_evidence_is_the_default_and_unknown_evidence_is_refused():
+    assert PipelineConfig().observation == "learned"
     assert PipelineConfig.paper().observation == "threshold"
     with pytest.raises(ValueError, match="observation"):
         PipelineConfig(observation="oracle")
@@ -163,3 +168,68 @@ def test_texture_gate_applies_to_learned_evidence_only_when_asked():
     # Gated, a flat field is never observed: the prior map stays; ungated it is observed.
     np.testing.assert_allclose(b.probability, PipelineConfig().hmm.p_initial)
     assert not np.allclose(a.probability, PipelineConfig().hmm.p_initial)
+
+
+def panned(frames, masks, px_per_frame=3, margin=60):
+    """The stream seen by a scope panning right to left: every frame shifted left by
+    px_per_frame more than the last (the tissue moves left in the image), as a crop of a
+    wider picture; returns (frames, masks) of the same size as the inputs."""
+    out, out_masks = [], []
+    for t, (frame, mask) in enumerate(zip(frames, masks, strict=True)):
+        wide = cv2.copyMakeBorder(frame, 0, 0, 0, margin, cv2.BORDER_REFLECT_101)
+        wide_mask = np.pad(mask, ((0, 0), (0, margin)))
+        shift = min(t * px_per_frame, margin)
+        out.append(np.ascontiguousarray(wide[:, shift:shift + W]))
+        out_masks.append(wide_mask[:, shift:shift + W])
+    return out, out_masks
+
+
+def test_a_panning_scope_is_not_blood_and_the_posterior_moves_with_the_tissue():
+    frames, masks = growing_stream(frames=20)
+    frames, masks = panned(frames, masks)
+    moving = Pipeline()
+    still = Pipeline(dataclasses.replace(PipelineConfig(), motion=MotionParams(enabled=False)))
+    for frame in frames:
+        a, b = moving.step(frame), still.step(frame)
+    # The pan is found: the tissue moves 3 px a frame at the input, 1.5 on the 160 px grid.
+    assert a.background.reliable and a.background.moving
+    assert a.background.M[0, 2] == pytest.approx(-1.5, abs=0.15)
+    # Without it everything that moves reads as blood; with it, only the stream.
+    outside = ~masks[-1]
+    assert b.mask[outside].mean() > 0.5
+    assert a.mask[outside].mean() < 0.05 and iou(a.mask, masks[-1]) > 0.7
+    # The posterior is carried with the tissue: it lies on the band's rows where the band
+    # is now, not where it was when the pan began.
+    cols = np.flatnonzero(a.probability.max(axis=0) > 0.5)
+    assert cols.size and cols.max() * 2 < W - 20
+
+
+def test_a_grey_instrument_crossing_the_view_is_unobserved_not_blood():
+    frames, masks = growing_stream(frames=24)
+    shaft = np.zeros((H, W), bool)
+    for t, frame in enumerate(frames):
+        shaft[:] = False
+        col = 20 + 10 * t  # a grey shaft sweeps across the band and the tissue
+        shaft[:, col:col + 16] = True
+        frame[shaft] = (150, 152, 155)
+        masks[t] = masks[t] & ~shaft
+    # The paper's evidence reads any motion as blood, the shaft's too.
+    threshold = PipelineConfig(observation="threshold")
+    found, blind = Pipeline(threshold), Pipeline(dataclasses.replace(
+        threshold, instruments=InstrumentParams(enabled=False)))
+    default = Pipeline()
+    for frame in frames:
+        result, unaware, learned = found.step(frame), blind.step(frame), default.step(frame)
+    hidden = cv2.resize(result.hidden.view(np.uint8), (W, H),
+                        interpolation=cv2.INTER_NEAREST).view(bool)
+    assert hidden[shaft].all()  # found from its colour, with its margin
+    # Blind to it, the sweep leaves a blood-shaped trail over the tissue (8,000 px when
+    # measured); found, next to nothing (28 px) away from the band's edges.
+    tissue = np.ones((H, W), bool)
+    tissue[BAND.start - 10:BAND.stop + 10] = False
+    assert unaware.mask[tissue].sum() > 3000
+    assert result.mask[tissue & ~hidden].sum() < 150
+    assert iou(result.mask, masks[-1]) > 0.7 > iou(unaware.mask, masks[-1])
+    assert learned.mask[tissue & ~hidden].sum() < 150 and iou(learned.mask, masks[-1]) > 0.7
+    # The path never runs over the instrument.
+    assert not shaft[tuple(result.trajectory.T)].any()
