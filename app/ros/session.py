@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from core import PipelineConfig
 from core.autonomy import AutonomyLoop, LoopConfig, Phase, wait
 from core.ports import Calibration, StereoDepth, WallClock
 
@@ -72,12 +73,10 @@ class RosSession:
         if first.has_right and calibration.baseline_mm:
             near, far = calibration.depth_range_mm()
             depth = StereoDepth(calibration.camera, calibration.baseline_mm, near, far)
-        from app.web.session import _pipeline
-
         config = LoopConfig(mode=request.mode, veto_cooldown_s=veto_cooldown_s)
         self.loop = AutonomyLoop(self.camera, calibration, self.clock, arm=self.crtk,
                                  depth=depth, valve=valve, config=config,
-                                 pipeline=_pipeline(width), hook=wait)
+                                 pipeline=PipelineConfig(), hook=wait)
         self.ticks = 0
         self._end_reason: str | None = None
         self.pose_ages_s: collections.deque = collections.deque(maxlen=60000)  # executing

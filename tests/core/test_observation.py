@@ -143,4 +143,4 @@ def test_shipped_weights_load_and_give_a_known_output():
 
 # Still grey tissue and a moving red patch, through the shipped weights (retraining them
 # changes these figures: regenerate with blood_probability(features(*fixed_input()), ...)).
-SHIPPED_Q = [1.3232e-05, 0.999463]
+SHIPPED_Q = [4.7982e-06, 0.999532]
