@@ -1,11 +1,13 @@
 """`python -m bench [NAME|all]`: ClearField's benchmark tables.
 
-speed  - ms per frame per stage and for Pipeline.step at three input sizes, every
-         flow backend; the planner alone on large regions; peak RSS of a 640x480 stream.
+speed  - ms per frame per stage and for Pipeline.step at 640x480, 1280x720 and
+         1920x1080, every flow backend and the paper's preset, a moving scope at 1080p;
+         the planner alone on large regions; peak RSS of a 640x480 stream.
 sim    - ms per fluid step and per 640x480 render of the simulated field, per scene.
-detect - mean and median IoU per scene, backend and preset, pipeline against the
-         threshold-only baseline, on the six simulated detection scenes; box plots.
-ablation - the default config's departures from the paper, one at a time (clips, seed 5).
+detect - mean and median IoU per scene, backend and preset, pipeline against its
+         unfiltered baseline, on the six still and the eight motion scenes; box plots.
+ablation - the default config's departures from the paper, one at a time (the clips of
+         seed 5, the still scenes, the motion scenes).
 suction- the paper's Table I: ten suction trials at each of the cavity's injection points.
 flow_epe - end-point error of every flow backend: held-out generated triplets, the
          simulated field, the four FlyingChairs pairs in ../shared/flow-samples/.
