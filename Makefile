@@ -11,7 +11,7 @@ ROS_PACKAGES := ros-core python3-rospy python3-genpy python3-genmsg python3-std-
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -e '.[dev,sweep]'
 	touch $(STAMP)
 
 # The supervision app on the simulated cavity: open the address it prints (Ctrl-C stops it).

@@ -164,7 +164,8 @@ def cmd_bench_detect(args: argparse.Namespace) -> int:
     with Progress("bench detect", runs, unit="runs") as bar:
         result = run_detection_benchmark(flows, config, frames=args.frames, scenes=scenes,
                                          on_step=lambda _: bar.advance(),
-                                         observations=observations)
+                                         observations=observations,
+                                         workers=_workers(args.workers))
     print(f"Detection IoU, {result['frames']} frames a scene at 640x480, preset {args.preset}, "
           f"{result['seconds']:.0f} s")
     print(table(result["rows"]))
@@ -193,7 +194,8 @@ def cmd_bench_suction(args: argparse.Namespace) -> int:
     with Progress("bench suction", args.trials * len(modes) * len(INJECTIONS),
                   unit="trials") as bar:
         result = run_suction_benchmark(args.trials, modes, base=base,
-                                       on_trial=lambda *_: bar.advance())
+                                       on_trial=lambda *_: bar.advance(),
+                                       workers=_workers(args.workers))
     print(f"Suction trials in the simulated cavity, {args.trials} a point and mode, depth "
           f"{args.depth}, calibration error {error_deg:g} deg / {error_mm:g} mm, mean +- sd "
           f"({result['seconds']:.0f} s)")
@@ -201,6 +203,20 @@ def cmd_bench_suction(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"trials": args.trials, "rows": result["rows"]}))
     return 0
+
+
+def _workers(workers: int | None) -> int | None:
+    """--workers N: N tasks at once on a local Ray (the sweep machinery); None: in process."""
+    if workers is None:
+        return None
+    if workers < 1:
+        raise InputError(f"--workers must be at least 1, got {workers}")
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        raise InputError("--workers runs on Ray, which is not installed: "
+                         "pip install 'clearfield[sweep]' (make test installs it)")
+    return workers
 
 
 def _calibration_error(text: str) -> tuple[float, float]:
@@ -286,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench_detect.add_argument("--scenes", choices=("all", "still", "motion"), default="all",
                               help="the six still-scope scenes, the motion scenes, or both")
     bench_detect.add_argument("--plot", type=Path, help="write a box plot (PNG)")
+    bench_detect.add_argument("--workers", type=int, help="run N scenes at once on a local "
+                              "Ray (clearfield sweep's machinery); default: in this process")
     bench_detect.add_argument("--json", action="store_true", help="end with one JSON line")
     bench_detect.set_defaults(func=cmd_bench_detect)
     bench_suction = bench_commands.add_parser(
@@ -304,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
                                help="a deliberate error in the camera-to-arm registration "
                                "(default 0,0)")
     bench_suction.add_argument("--json", action="store_true", help="end with one JSON line")
+    bench_suction.add_argument("--workers", type=int, help="run N trials at once on a local "
+                               "Ray (clearfield sweep's machinery); default: in this process")
     bench_suction.set_defaults(func=cmd_bench_suction)
     from app.web.serve import add_parser as add_serve
     add_serve(commands)
@@ -313,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_users(commands)
     from app.lab.train import add_parser as add_train
     add_train(commands)
+    from app.lab.sweep_cli import add_parser as add_sweep
+    add_sweep(commands)
     return parser
 
 

@@ -18,6 +18,8 @@ faults - issue 12's fault figures: aborts with the store locked and under 50 rea
          schemathesis.
 soak   - 10 minutes of real-time closed-loop trials under 10 dashboard clients; memory
          and latency in the first and the last minute.
+sweep  - bench suction --trials 10 on the sweep machinery (Ray), 1 worker then 2: the
+         speed-up and whether both give the same figures per seed.
 suction_diagnosis - paper-mode trials with one change at a time (not part of all).
 Results also go to bench-out/<name>.json.
 """
@@ -37,6 +39,7 @@ from bench import (
     serve,
     sim,
     soak,
+    sweep,
     speed,
     suction,
     suction_diagnosis,
@@ -49,14 +52,15 @@ def main() -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("which", nargs="?", default="all",
                         choices=("speed", "sim", "detect", "ablation", "flow_epe", "suction",
-                                 "serve", "faults", "soak", "suction_diagnosis", "all"))
+                                 "serve", "faults", "soak", "sweep", "suction_diagnosis", "all"))
     parser.add_argument("--out", type=Path, default=Path("bench-out"))
     args = parser.parse_args()
     print(f"machine: {describe()}\n")
     args.out.mkdir(parents=True, exist_ok=True)
     for name, module in (("speed", speed), ("sim", sim), ("detect", detect),
                          ("ablation", ablation), ("flow_epe", flow_epe), ("suction", suction),
-                         ("serve", serve), ("faults", faults), ("soak", soak)):
+                         ("serve", serve), ("faults", faults), ("soak", soak),
+                         ("sweep", sweep)):
         if args.which in (name, "all"):
             results = module.run(args.out)
             (args.out / f"{name}.json").write_text(json.dumps(results, indent=1))

@@ -28,11 +28,14 @@ BENCH_SEEDS = {name: 1000 + i for i, name in enumerate(DETECTION_SCENES)} \
     | {name: 2000 + i for i, name in enumerate(MOTION_SCENES)}
 
 
-def scene_frames(scene: str, frames: int = BENCH_FRAMES) -> tuple[list, dict]:
-    """The scene's benchmark sequence: (images, {frame: truth mask})."""
+def scene_frames(scene: str, frames: int = BENCH_FRAMES, variant: int = 0
+                 ) -> tuple[list, dict]:
+    """The scene's benchmark sequence: (images, {frame: truth mask}); `variant` > 0 renders
+    it at another seed (BENCH_SEEDS + 100 x variant), for sweeps over seeds."""
+    seed = BENCH_SEEDS[scene] + 100 * variant
     if scene in MOTION_SCENES:
-        return motion_frames(scene, frames, seed=BENCH_SEEDS[scene])
-    field = SurgicalField(scene, seed=BENCH_SEEDS[scene])
+        return motion_frames(scene, frames, seed=seed)
+    field = SurgicalField(scene, seed=seed)
     images, truth = [], {}
     for t in range(frames):
         frame = field.next_frame()
@@ -50,8 +53,11 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
                             scenes: Sequence[str] = ALL_SCENES,
                             frames: int = BENCH_FRAMES,
                             on_step: Callable[[str], None] | None = None,
-                            observations: Sequence[str] = ("threshold",)) -> dict:
-    """Score every scene with every flow backend and every kind of HMM evidence;
+                            observations: Sequence[str] = ("threshold",),
+                            workers: int | None = None) -> dict:
+    """Score every scene with every flow backend and every kind of HMM evidence, in this
+    process or, with `workers`, as that many tasks at once on a local Ray (app.lab.sweep;
+    the config must then be the default or the paper's preset);
     returns {"rows": [...], "per_frame": {...}}.
 
     Each row holds scene, flow, observation, method, mean_iou, median_iou and frames;
@@ -61,12 +67,18 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
     config = config or PipelineConfig()
     rows, per_frame = [], {}
     tic = time.perf_counter()
+    done = None if workers is None else \
+        _on_workers(config, flows, scenes, frames, observations, workers, on_step)
     for scene in scenes:
-        images, truth = scene_frames(scene, frames)
+        if done is None:
+            images, truth = scene_frames(scene, frames)
         for flow in flows:
             for observation in observations:
-                run = dataclasses.replace(config.with_flow(flow), observation=observation)
-                scores = score_stream(images, truth, run, METHODS)
+                if done is None:
+                    run = dataclasses.replace(config.with_flow(flow), observation=observation)
+                    scores = score_stream(images, truth, run, METHODS)
+                else:
+                    scores = done[scene, flow, observation]
                 label = variant(flow, observation)
                 for method in METHODS:
                     values = np.array([scores[method][t] for t in sorted(scores[method])])
@@ -75,10 +87,43 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
                                  "median_iou": float(np.median(values)),
                                  "frames": len(values)})
                     per_frame[f"{scene}/{label}/{method}"] = values.tolist()
-                if on_step:
+                if on_step and done is None:
                     on_step(f"{scene}/{label}")
     return {"rows": rows, "per_frame": per_frame, "seconds": time.perf_counter() - tic,
             "seeds": BENCH_SEEDS, "frames": frames}
+
+
+def _on_workers(config: PipelineConfig, flows, scenes, frames, observations, workers,
+                on_step) -> dict:
+    """{(scene, flow, observation): {method: {frame: IoU}}} from the sweep machinery."""
+    from app.lab.sweep import execute
+    from app.lab.sweep_spec import Task
+
+    presets = {"default": PipelineConfig(), "paper": PipelineConfig.paper()}
+    preset = next((name for name, c in presets.items()
+                   if dataclasses.replace(c, observation=config.observation) == config), None)
+    if preset is None:
+        raise ValueError("the detection benchmark on workers runs the default or the paper's "
+                         "preset; this config is neither")
+    tasks = [Task("detect", {"detect.scene": scene, "detect.flow": flow, "detect.frames": frames,
+                             "detect.preset": preset, "pipeline.observation": observation}, 0)
+             for scene in scenes for flow in flows for observation in observations]
+    out = {}
+
+    def on_result(task: Task, outcome: dict) -> None:
+        p = task.params
+        if outcome["status"] != "ok":
+            raise RuntimeError(f"{p['detect.scene']}/{p['detect.flow']} failed: "
+                               f"{outcome['error']}")
+        m = outcome["metrics"]
+        out[p["detect.scene"], p["detect.flow"], p["pipeline.observation"]] = {
+            "pipeline": dict(enumerate(m["per_frame_iou"])),
+            "threshold": dict(enumerate(m["threshold_per_frame_iou"]))}
+        if on_step:
+            on_step(f"{p['detect.scene']}/{variant(p['detect.flow'], p['pipeline.observation'])}")
+
+    execute(tasks, on_result, workers=workers)
+    return out
 
 
 def _label(row: dict) -> str:

@@ -24,10 +24,50 @@ COLUMNS = ("liquid_suctioned_pct", "liquid_remaining_pct", "time_to_react_s", "t
            "max_penetration_mm", "path_length_mm")
 
 
+def _changes(base: TrialConfig) -> dict:
+    """base's fields that differ from BENCH_CONFIG, as a sweep's `trial.*` parameters."""
+    out = {}
+    for f in dataclasses.fields(TrialConfig):
+        value = getattr(base, f.name)
+        if f.name not in ("seed", "injection", "mode") and value != getattr(BENCH_CONFIG, f.name):
+            if f.name == "pipeline" or not isinstance(value, int | float | str | tuple | None):
+                raise ValueError(f"the benchmark on workers takes trial parameters a sweep "
+                                 f"can name; {f.name} = {value!r} is not one")
+            out[f"trial.{f.name}"] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def _trials_on_workers(base: TrialConfig, trials: int, modes: Sequence[str],
+                       injections: Sequence[str], workers: int, on_trial) -> dict:
+    """Every trial as a task of the sweep machinery (app.lab.sweep, on Ray)."""
+    from app.lab.sweep import execute
+    from app.lab.sweep_spec import Task
+
+    fixed = _changes(base)
+    tasks = [Task("suction", {**fixed, "trial.injection": injection, "trial.mode": mode}, seed)
+             for mode in modes for injection in injections for seed in range(trials)]
+    results = {}
+
+    def on_result(task: Task, outcome: dict) -> None:
+        if outcome["status"] != "ok":
+            raise RuntimeError(f"trial {task.params} seed {task.seed} failed: "
+                               f"{outcome['error']}")
+        results[task.key] = outcome["metrics"]
+        if on_trial:
+            on_trial(task.params["trial.mode"], task.params["trial.injection"], task.seed,
+                     outcome["metrics"])
+
+    execute(tasks, on_result, workers=workers)
+    return {(t.params["trial.mode"], t.params["trial.injection"], t.seed): results[t.key]
+            for t in tasks}
+
+
 def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfig | None = None,
                           injections: Sequence[str] = INJECTIONS,
-                          on_trial: Callable[[str, str, int, dict], None] | None = None) -> dict:
-    """`trials` trials (seeds 0..trials-1) per injection point and mode.
+                          on_trial: Callable[[str, str, int, dict], None] | None = None,
+                          workers: int | None = None) -> dict:
+    """`trials` trials (seeds 0..trials-1) per injection point and mode; in this process, or
+    with `workers`, as that many tasks at once on a local Ray (app.lab.sweep).
 
     Returns {"rows": [...], "trials": [...]}: a row per injection and mode with the mean and
     the standard deviation ("*_sd") of each metric over its trials; every trial's metrics.
@@ -35,17 +75,23 @@ def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfi
     base = base or BENCH_CONFIG
     rows, every = [], []
     tic = time.perf_counter()
+    done = None if workers is None else \
+        _trials_on_workers(base, trials, modes, injections, workers, on_trial)
     for mode in modes:
         for injection in injections:
             runs = []
             for seed in range(trials):
-                config = dataclasses.replace(base, injection=injection, mode=mode, seed=seed)
-                with Trial(config) as trial:
-                    metrics = trial.run().as_dict()
+                if done is not None:
+                    metrics = dict(done[mode, injection, seed])
+                else:
+                    config = dataclasses.replace(base, injection=injection, mode=mode,
+                                                 seed=seed)
+                    with Trial(config) as trial:
+                        metrics = trial.run().as_dict()
                 metrics.update(injection=injection, mode=mode, seed=seed, depth=base.depth)
                 runs.append(metrics)
                 every.append(metrics)
-                if on_trial:
+                if on_trial and done is None:
                     on_trial(mode, injection, seed, metrics)
             row = {"injection": injection, "mode": mode, "depth": base.depth,
                    "calibration_error_deg": base.calibration_error_deg,

@@ -38,7 +38,12 @@ class Serve:
                 return httpx.get(f"{self.url}/api/health").status_code == 200
             except httpx.TransportError:
                 return False
-        wait_until(healthy, 60, "the server")
+        try:
+            wait_until(healthy, 60, "the server")
+        except BaseException as error:
+            self.stop()  # a server that did not come up is not left running
+            raise AssertionError(f"the server did not come up: "
+                                 f"{self.log.read_text()[-2000:]}") from error
 
     def stop(self) -> None:
         self.process.terminate()
@@ -150,16 +155,20 @@ class Setup:
         # The bleed starts once the app is watching: its closed loop takes the tissue from
         # the first frame, before any blood (as a surgeon starts supervising before the cut).
         self.sim = SimRos(roscore, tmp_path, "--bleed-after", "15")
-        self.serve = None
-        wait_until(lambda: self.truths, 30, "the simulator")
-        check = subprocess.run([sys.executable, "-m", "app.cli", "robot", "check",
-                                "--master-uri", roscore], capture_output=True, text=True,
-                               timeout=60, env={**os.environ, "ROS_MASTER_URI": roscore})
-        assert check.returncode == 0, check.stdout + check.stderr
-        self.serve = Serve(roscore, tmp_path, "--arm", "ros", "--calibration",
-                           str(self.sim.registration), "--mode", "closed-loop", *serve_args)
-        self.api = httpx.Client(base_url=self.serve.url, headers=AUTH, timeout=10)
-        self.dashboard = Dashboard(self.serve.url)
+        self.serve = self.dashboard = None
+        try:
+            wait_until(lambda: self.truths, 30, "the simulator")
+            check = subprocess.run([sys.executable, "-m", "app.cli", "robot", "check",
+                                    "--master-uri", roscore], capture_output=True, text=True,
+                                   timeout=60, env={**os.environ, "ROS_MASTER_URI": roscore})
+            assert check.returncode == 0, check.stdout + check.stderr
+            self.serve = Serve(roscore, tmp_path, "--arm", "ros", "--calibration",
+                               str(self.sim.registration), "--mode", "closed-loop", *serve_args)
+            self.api = httpx.Client(base_url=self.serve.url, headers=AUTH, timeout=10)
+            self.dashboard = Dashboard(self.serve.url)
+        except BaseException:
+            self.close()  # a set-up that fails leaves no simulator running behind it
+            raise
 
     def executing(self) -> str:
         """Approve the first proposal and wait for the arm to move."""
@@ -173,8 +182,9 @@ class Setup:
         return pid
 
     def close(self) -> None:
-        if self.serve is not None:
+        if self.dashboard is not None:
             self.dashboard.close()
+        if self.serve is not None:
             self.serve.stop()
         self.sim.stop()
 

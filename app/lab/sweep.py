@@ -1,0 +1,245 @@
+"""`clearfield sweep`: every point and seed of a spec as a Ray task, results in one SQLite file.
+
+The command starts a local Ray of its own (`--workers` CPUs) unless `--address` names a
+cluster. Each task's row lands in DIR/results.sqlite as the task finishes (the config hash,
+the code's commit, the parameters, the metrics, or the error), so `--resume` skips what
+is done and a crash loses only the tasks that were running. Ray is imported here only
+(`pip install clearfield[sweep]`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+import subprocess
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from app.io.progress import Progress
+from app.lab.sweep_spec import SweepSpec, Task, build
+
+__all__ = ["ResultStore", "commit", "execute", "run_sweep", "run_task"]
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS results (
+    key TEXT PRIMARY KEY, kind TEXT NOT NULL, seed INTEGER NOT NULL, params TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('ok', 'failed')), metrics TEXT, error TEXT,
+    seconds REAL, commit_id TEXT, finished_s REAL);
+CREATE TABLE IF NOT EXISTS runs (key TEXT NOT NULL, status TEXT NOT NULL, finished_s REAL);
+CREATE TABLE IF NOT EXISTS sweep (name TEXT PRIMARY KEY, value TEXT);
+"""
+
+
+def commit() -> str:
+    """The code's commit (git HEAD, "+dirty" with uncommitted changes), or "unknown"."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                              text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=root, capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("+dirty" if dirty.strip() else "")
+
+
+class ResultStore:
+    """DIR/results.sqlite: one row per task (key), and one per finished run of a task."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.path = self.folder / "results.sqlite"
+        self._db = sqlite3.connect(self.path)
+        self._db.executescript(_SCHEMA)
+
+    def close(self) -> None:
+        self._db.close()
+
+    def set_spec(self, spec: SweepSpec) -> None:
+        """Remember the spec; a folder holds one sweep (ValueError for another's)."""
+        text = json.dumps({"kind": spec.kind, "seeds": list(spec.seeds),
+                           "grid": {k: list(v) for k, v in spec.grid.items()},
+                           "zip": {k: list(v) for k, v in spec.zipped.items()},
+                           "fixed": spec.fixed}, sort_keys=True)
+        row = self._db.execute("SELECT value FROM sweep WHERE name = 'spec'").fetchone()
+        if row is None:
+            with self._db:
+                self._db.execute("INSERT INTO sweep VALUES ('spec', ?)", (text,))
+        elif row[0] != text:
+            raise ValueError(f"{self.path} holds another sweep's results; give another --out")
+
+    def spec(self) -> dict | None:
+        row = self._db.execute("SELECT value FROM sweep WHERE name = 'spec'").fetchone()
+        return json.loads(row[0]) if row else None
+
+    def done(self) -> set[str]:
+        """Keys of the tasks that finished well (a failed one runs again on resume)."""
+        return {k for (k,) in self._db.execute("SELECT key FROM results WHERE status = 'ok'")}
+
+    def record(self, task: Task, outcome: dict, commit_id: str) -> None:
+        now = time.time()
+        with self._db:
+            self._db.execute(
+                "INSERT OR REPLACE INTO results VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (task.key, task.kind, task.seed, json.dumps(task.params, sort_keys=True),
+                 outcome["status"], json.dumps(outcome.get("metrics")), outcome.get("error"),
+                 outcome.get("seconds"), commit_id, now))
+            self._db.execute("INSERT INTO runs VALUES (?, ?, ?)",
+                             (task.key, outcome["status"], now))
+
+    def rows(self) -> list[dict]:
+        """Every task's row: key, seed, status, params, metrics, error, seconds, commit."""
+        out = []
+        for key, seed, params, status, metrics, error, seconds, commit_id in self._db.execute(
+                "SELECT key, seed, params, status, metrics, error, seconds, commit_id "
+                "FROM results ORDER BY params, seed"):
+            out.append({"key": key, "seed": seed, "status": status,
+                        "params": json.loads(params), "metrics": json.loads(metrics) or {},
+                        "error": error, "seconds": seconds, "commit": commit_id})
+        return out
+
+    def runs(self) -> dict[str, int]:
+        """How many times each key has finished (ok or failed)."""
+        return dict(self._db.execute("SELECT key, COUNT(*) FROM runs GROUP BY key"))
+
+
+def run_task(task: Task) -> dict:
+    """Run one task in this process: {"status", "metrics" | "error", "seconds"}."""
+    tic = time.perf_counter()
+    try:
+        metrics = _suction(task) if task.kind == "suction" else _detect(task)
+    except Exception as error:  # a failed point is a result, not the sweep's end
+        return {"status": "failed", "error": f"{type(error).__name__}: {error}",
+                "seconds": time.perf_counter() - tic}
+    return {"status": "ok", "metrics": metrics, "seconds": time.perf_counter() - tic}
+
+
+def _suction(task: Task) -> dict:
+    from sim.trial import Trial
+
+    (config,) = build(task.kind, task.params, task.seed)
+    with Trial(config) as trial:
+        return trial.run().as_dict()
+
+
+def _detect(task: Task) -> dict:
+    import numpy as np
+
+    from app.lab.detect_bench import scene_frames
+    from app.lab.evaluation import score_stream
+
+    scene, frames, config = build(task.kind, task.params, task.seed)
+    images, truth = scene_frames(scene, frames, variant=task.seed)
+    scores = score_stream(images, truth, config)
+    out = {}
+    for method, values in scores.items():
+        iou = np.array([values[t] for t in sorted(values)])
+        prefix = "" if method == "pipeline" else f"{method}_"
+        out[f"{prefix}mean_iou"] = float(iou.mean())
+        out[f"{prefix}median_iou"] = float(np.median(iou))
+        out[f"{prefix}per_frame_iou"] = [float(v) for v in iou]
+    return out
+
+
+def execute(tasks: Sequence[Task], on_result: Callable[[Task, dict], None], *,
+            workers: int | None = None, address: str | None = None,
+            progress: Progress | None = None) -> None:
+    """Run the tasks on Ray, calling on_result(task, outcome) in this process as each one
+    finishes. A local Ray of `workers` CPUs is started and stopped here unless `address`
+    names a running cluster; at most `workers` tasks run at once either way."""
+    import ray
+
+    if not tasks:
+        return
+    started = not ray.is_initialized()
+    if started:
+        # The driver's own environment reaches the workers: this checkout on sys.path.
+        root = str(Path(__file__).resolve().parents[2])
+        env = {"env_vars": {"PYTHONPATH": os.pathsep.join(
+            p for p in (root, os.environ.get("PYTHONPATH")) if p)}}
+        kwargs = {"address": address, "runtime_env": env, "include_dashboard": False,
+                  "logging_level": "ERROR", "log_to_driver": False}
+        if address is None:
+            kwargs["num_cpus"] = workers or os.cpu_count() or 1
+        ray.init(**kwargs)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
+        limit = workers or int(ray.cluster_resources().get("CPU", 1))
+        waiting, running, tic = list(tasks), {}, time.perf_counter()
+        done = failed = 0
+        while waiting or running:
+            while waiting and len(running) < limit:
+                task = waiting.pop(0)
+                running[remote.remote(task)] = task
+            ready, _ = ray.wait(list(running), num_returns=1)
+            for ref in ready:
+                task = running.pop(ref)
+                try:
+                    outcome = ray.get(ref)
+                except Exception as error:  # the worker itself died
+                    outcome = {"status": "failed", "error": f"{type(error).__name__}: {error}"}
+                on_result(task, outcome)
+                done += 1
+                failed += outcome["status"] == "failed"
+                if progress is not None:
+                    rate = done / max(time.perf_counter() - tic, 1e-9)
+                    left = (len(waiting) + len(running)) / rate
+                    progress.label = (f"sweep ({len(running)} running, {failed} failed, "
+                                      f"~{left / 60:.0f} min left)")
+                    progress.advance()
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_sweep(spec: SweepSpec, out: Path, *, workers: int | None = None,
+              address: str | None = None, resume: bool = False, stream=None) -> dict:
+    """Run a sweep into `out`; returns {"ran", "skipped", "failed", "seconds"}."""
+    store = ResultStore(out)
+    try:
+        done = store.done()
+        if done and not resume:
+            raise ValueError(f"{store.path} already holds {len(done)} results: pass --resume "
+                             "to go on with them, or give another --out")
+        store.set_spec(spec)
+        tasks = [t for t in spec.tasks() if t.key not in done]
+        commit_id, failed, tic = commit(), 0, time.perf_counter()
+
+        def on_result(task: Task, outcome: dict) -> None:
+            nonlocal failed
+            store.record(task, outcome, commit_id)
+            failed += outcome["status"] == "failed"
+
+        with Progress("sweep", len(tasks), stream=stream, unit="tasks") as bar:
+            execute(tasks, on_result, workers=workers, address=address, progress=bar)
+        return {"ran": len(tasks), "skipped": len(spec.tasks()) - len(tasks), "failed": failed,
+                "seconds": time.perf_counter() - tic}
+    finally:
+        store.close()
+
+
+def _point_rows(rows: list[dict]) -> list[dict[str, Any]]:
+    """Means and spreads of every metric per point (over its seeds that ran well)."""
+    import numpy as np
+
+    points: dict[str, list[dict]] = {}
+    for row in rows:
+        points.setdefault(json.dumps(row["params"], sort_keys=True), []).append(row)
+    out = []
+    for text, group in points.items():
+        ok = [r for r in group if r["status"] == "ok"]
+        entry: dict[str, Any] = {"params": json.loads(text), "seeds": len(group),
+                                 "ok": len(ok)}
+        names = sorted({k for r in ok for k, v in r["metrics"].items()
+                        if isinstance(v, int | float) and not isinstance(v, bool)})
+        for name in names:
+            values = np.array([r["metrics"][name] for r in ok
+                               if isinstance(r["metrics"].get(name), int | float)], float)
+            entry[name] = float(values.mean()) if values.size else None
+            entry[name + "_sd"] = float(values.std()) if values.size else None
+        out.append(entry)
+    return out

@@ -1,0 +1,112 @@
+"""`clearfield sweep report DIR`: the means and spreads per point, a plot, the rows as JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.lab.sweep import ResultStore, _point_rows
+
+__all__ = ["DEFAULT_METRIC", "plot", "report", "table"]
+
+DEFAULT_METRIC = {"suction": "liquid_suctioned_pct", "detect": "mean_iou"}
+
+
+def _swept(spec: dict) -> list[str]:
+    axes = {**spec["grid"], **spec.get("zip", {})}
+    return [name for name, values in axes.items() if len(values) > 1]
+
+
+def _label(params: dict, names: list[str]) -> str:
+    return ", ".join(f"{n.split('.', 1)[-1]}={params.get(n)}" for n in names) or "(one point)"
+
+
+def table(spec: dict, rows: list[dict], metrics: list[str]) -> str:
+    """One line per point: its swept parameters, seeds that ran well, mean +- sd."""
+    swept = _swept(spec) or list(spec["grid"]) or list(spec.get("zip", {}))
+    points = _point_rows(rows)
+    head = f"{'point':<44} {'ok':>5}" + "".join(f" {m[:22]:>24}" for m in metrics)
+    lines = [head]
+    for p in points:
+        cells = ""
+        for m in metrics:
+            value, spread = p.get(m), p.get(m + "_sd")
+            text = "-" if value is None else f"{value:.3f} +-{spread:.3f}"
+            cells += f" {text:>24}"
+        lines.append(f"{_label(p['params'], swept)[:44]:<44} {p['ok']:>2}/{p['seeds']:<2}{cells}")
+    failed = [r for r in rows if r["status"] == "failed"]
+    if failed:
+        lines.append(f"{len(failed)} failed task(s); the first: seed {failed[0]['seed']}, "
+                     f"{_label(failed[0]['params'], swept)}: {failed[0]['error']}")
+    return "\n".join(lines)
+
+
+def plot(spec: dict, rows: list[dict], metric: str, x: str, path: Path) -> None:
+    """The metric's mean +- sd against parameter x, one line per combination of the other
+    swept parameters (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    together = set(spec.get("zip", {})) if x in spec.get("zip", {}) else {x}
+    others = [n for n in _swept(spec) if n not in together]
+    lines: dict[str, list[tuple[float, float, float]]] = {}
+    for p in _point_rows(rows):
+        if p.get(metric) is None or not isinstance(p["params"].get(x), int | float):
+            continue
+        lines.setdefault(_label(p["params"], others), []).append(
+            (float(p["params"][x]), p[metric], p[metric + "_sd"]))
+    if not lines:
+        raise ValueError(f"no point has a number for {x!r} and a value of {metric!r}")
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for label, points in sorted(lines.items()):
+        xs, means, sds = (np.array(v) for v in zip(*sorted(points), strict=True))
+        ax.errorbar(xs, means, yerr=sds, marker="o", capsize=3, label=label)
+    ax.set_xlabel(x)
+    ax.set_ylabel(f"{metric} (mean +- sd over seeds)")
+    ax.grid(alpha=0.3)
+    if len(lines) > 1 or others:
+        ax.legend(fontsize=8)
+    ax.set_title(f"{spec['kind']} sweep, {len(spec['seeds'])} seeds a point")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def report(folder: Path, metric: str | None = None, x: str | None = None,
+           plot_path: Path | None = None) -> dict[str, Any]:
+    """The sweep in `folder`: {"spec", "rows", "table"}; draws the plot if asked."""
+    path = Path(folder) / "results.sqlite"
+    if not path.is_file():
+        raise ValueError(f"{folder} holds no sweep (no results.sqlite)")
+    store = ResultStore(folder)
+    try:
+        spec, rows = store.spec(), store.rows()
+    finally:
+        store.close()
+    if spec is None:
+        raise ValueError(f"{path} has no sweep recorded in it")
+    metric = metric or DEFAULT_METRIC[spec["kind"]]
+    extra = ("time_to_react_s", "max_penetration_mm", "threshold_mean_iou")
+    metrics = [metric] + [m for m in extra
+                          if m != metric and any(m in r["metrics"] for r in rows)]
+    if plot_path is not None:
+        swept = _swept(spec)
+        axes = {**spec["grid"], **spec.get("zip", {})}
+        x = x or next((n for n in swept if all(isinstance(v, int | float) for v in axes[n])),
+                      None)
+        if x is None:
+            raise ValueError("no swept parameter has numeric values to plot against; "
+                             "name one with --x")
+        plot(spec, rows, metric, x, plot_path)
+    out_rows = [{"seed": r["seed"], "status": r["status"], **r["params"], **r["metrics"],
+                 **({"error": r["error"]} if r["error"] else {})} for r in rows]
+    return {"spec": spec, "rows": out_rows, "table": table(spec, rows, metrics)}
+
+
+def json_line(result: dict) -> str:
+    return json.dumps({"rows": result["rows"]})

@@ -1,0 +1,202 @@
+"""What a sweep runs: its TOML specification, its points and seeds, and each task's config.
+
+A spec names parameters by dotted names: `trial.*` the fields of sim.trial.TrialConfig
+(suction), `pipeline.*` those of core.PipelineConfig and its parameter objects
+(`pipeline.hmm.gamma_o`), and for detection `detect.scene`, `detect.flow`, `detect.frames`
+and `detect.preset` ("default" or "paper": the configuration `pipeline.*` changes).
+Every combination of `[grid]` values is a point, the lists of `[zip]` (of one length)
+varying together as one more axis (a calibration error in degrees with its millimetres);
+each point runs once per seed. A task's
+key is the hash of its kind, parameters and seed, so a result is found again whatever
+order the spec lists things in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["KINDS", "SpecError", "SweepSpec", "Task", "load_spec", "parse_spec"]
+
+KINDS = ("suction", "detect")
+DETECT_FIELDS = ("scene", "flow", "frames", "preset")
+
+
+class SpecError(ValueError):
+    """A sweep specification that cannot run, with the sentence that says why."""
+
+
+@dataclass(frozen=True)
+class Task:
+    """One point of the grid at one seed."""
+
+    kind: str
+    params: dict[str, Any]  # dotted name -> value, the grid's and the fixed ones
+    seed: int
+
+    @property
+    def key(self) -> str:
+        """The config hash: kind, parameters and seed, canonically."""
+        text = json.dumps({"kind": self.kind, "params": self.params, "seed": self.seed},
+                          sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    @property
+    def point(self) -> dict[str, Any]:
+        return dict(self.params)
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    kind: str
+    seeds: tuple[int, ...]
+    grid: dict[str, tuple]  # swept: dotted name -> values
+    fixed: dict[str, Any]
+    zipped: dict[str, tuple] = dataclasses.field(default_factory=dict)  # swept together
+
+    def points(self) -> list[dict[str, Any]]:
+        """Every combination of the grid (and the zipped axis), with the fixed values."""
+        names = list(self.grid)
+        axes = [self.grid[n] for n in names]
+        if self.zipped:
+            axes.append(tuple(zip(*self.zipped.values(), strict=True)))
+        out = []
+        for values in itertools.product(*axes):
+            point = {**self.fixed, **dict(zip(names, values[:len(names)], strict=True))}
+            if self.zipped:
+                point.update(zip(self.zipped, values[-1], strict=True))
+            out.append(point)
+        return out
+
+    @property
+    def swept(self) -> dict[str, tuple]:
+        """Every parameter that varies, grid and zip: name -> values."""
+        return {**self.grid, **self.zipped}
+
+    def tasks(self) -> list[Task]:
+        return [Task(self.kind, point, seed) for point in self.points() for seed in self.seeds]
+
+
+def load_spec(path: Path) -> SweepSpec:
+    """Read and check a TOML spec; SpecError says what is wrong and where."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SpecError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as error:
+        raise SpecError(f"{path}: not valid TOML: {error}") from None
+    try:
+        return parse_spec(data)
+    except SpecError as error:
+        raise SpecError(f"{path}: {error}") from None
+
+
+def parse_spec(data: dict) -> SweepSpec:
+    """Check a spec's contents and build every task's configuration once, so that a bad
+    name or value fails here, before anything runs."""
+    unknown = set(data) - {"kind", "seeds", "grid", "zip", "fixed"}
+    if unknown:
+        raise SpecError(f"unknown top-level keys {sorted(unknown)}; a spec has kind, seeds, "
+                        "[grid], [zip] and [fixed]")
+    kind = data.get("kind")
+    if kind not in KINDS:
+        raise SpecError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    seeds = data.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
+        raise SpecError(f"seeds must be a non-empty list of integers >= 0, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise SpecError(f"seeds repeat: {seeds}")
+    grid, zipped, fixed = data.get("grid", {}), data.get("zip", {}), data.get("fixed", {})
+    if not all(isinstance(t, dict) for t in (grid, zipped, fixed)):
+        raise SpecError("[grid], [zip] and [fixed] must be tables of dotted names")
+    for table, entries in (("grid", grid), ("zip", zipped)):
+        for name, values in entries.items():
+            if not isinstance(values, list) or not values:
+                raise SpecError(f"{table} {name!r} must be a non-empty list of values, got "
+                                f"{values!r}")
+    if len({len(v) for v in zipped.values()}) > 1:
+        raise SpecError(f"the lists of [zip] vary together and must be of one length, got "
+                        f"{ {k: len(v) for k, v in zipped.items()} }")
+    both = (set(grid) | set(zipped)) & set(fixed) | set(grid) & set(zipped)
+    if both:
+        raise SpecError(f"{sorted(both)} are given twice (swept, zipped or fixed)")
+    spec = SweepSpec(kind, tuple(seeds), {k: tuple(v) for k, v in grid.items()}, dict(fixed),
+                     {k: tuple(v) for k, v in zipped.items()})
+    for point in spec.points():
+        build(kind, point, seeds[0])
+    return spec
+
+
+def _replace(obj: Any, path: list[str], value: Any, where: str) -> Any:
+    """obj with the field at `path` (nested dataclasses) set to value."""
+    if not dataclasses.is_dataclass(obj):
+        raise SpecError(f"{where}: {type(obj).__name__} has no fields")
+    names = [f.name for f in dataclasses.fields(obj)]
+    if path[0] not in names:
+        raise SpecError(f"{where}: {type(obj).__name__} has no field {path[0]!r}; "
+                        f"it has {', '.join(names)}")
+    current = getattr(obj, path[0])
+    if len(path) > 1:
+        value = _replace(current, path[1:], value, where)
+    elif isinstance(current, tuple) and isinstance(value, list):
+        value = tuple(value)
+    try:
+        return dataclasses.replace(obj, **{path[0]: value})
+    except (TypeError, ValueError) as error:
+        raise SpecError(f"{where} = {value!r}: {error}") from None
+
+
+def build(kind: str, params: dict[str, Any], seed: int):
+    """The task's configuration: (TrialConfig,) for suction, (scene, frames, PipelineConfig)
+    for detection; SpecError for a name or value that does not fit."""
+    from core import PipelineConfig
+
+    presets = {"default": PipelineConfig(), "paper": PipelineConfig.paper()}
+    preset = params.get("detect.preset", "default")
+    if preset not in presets:
+        raise SpecError(f"detect.preset must be one of {', '.join(presets)}, got {preset!r}")
+    pipeline, trial = presets[preset], None
+    detect = {"scene": "channel", "flow": None, "frames": 61, "preset": preset}
+    if kind == "suction":
+        from app.lab.suction_bench import BENCH_CONFIG
+
+        trial = dataclasses.replace(BENCH_CONFIG, seed=seed)
+    for name, value in params.items():
+        head, _, rest = name.partition(".")
+        if head == "pipeline" and rest:
+            pipeline = _replace(pipeline, rest.split("."), value, name)
+        elif head == "trial" and rest and kind == "suction":
+            trial = _replace(trial, rest.split("."), value, name)
+        elif head == "detect" and rest in DETECT_FIELDS and kind == "detect":
+            detect[rest] = value
+        else:
+            allowed = "trial.*, pipeline.*" if kind == "suction" else \
+                "pipeline.*, " + ", ".join(f"detect.{f}" for f in DETECT_FIELDS)
+            raise SpecError(f"{name!r} is not a {kind} parameter; name {allowed}")
+    if kind == "suction":
+        if "trial.pipeline" in params or "trial.seed" in params:
+            raise SpecError("set the pipeline as pipeline.* and the seeds as seeds = [...], "
+                            "not trial.pipeline or trial.seed")
+        return (dataclasses.replace(trial, pipeline=pipeline),)
+    from app.lab.detect_bench import ALL_SCENES
+    from core.flow import FLOW_BACKENDS
+
+    if detect["scene"] not in ALL_SCENES:
+        raise SpecError(f"detect.scene {detect['scene']!r} is not a scene; choose one of "
+                        f"{', '.join(ALL_SCENES)}")
+    if detect["flow"] is not None:
+        if detect["flow"] not in FLOW_BACKENDS:
+            raise SpecError(f"detect.flow {detect['flow']!r}: choose one of "
+                            f"{', '.join(FLOW_BACKENDS)}")
+        pipeline = pipeline.with_flow(detect["flow"])
+    if not isinstance(detect["frames"], int) or detect["frames"] < 2:
+        raise SpecError(f"detect.frames must be an integer >= 2, got {detect['frames']!r}")
+    return detect["scene"], detect["frames"], pipeline
