@@ -39,10 +39,10 @@ from bench import (
     serve,
     sim,
     soak,
-    sweep,
     speed,
     suction,
     suction_diagnosis,
+    sweep,
 )
 from bench.machine import describe
 
