@@ -161,8 +161,9 @@ def execute(tasks: Sequence[Task], on_result: Callable[[Task, dict], None], *,
         root = str(Path(__file__).resolve().parents[2])
         env = {"env_vars": {"PYTHONPATH": os.pathsep.join(
             p for p in (root, os.environ.get("PYTHONPATH")) if p)}}
-        kwargs = {"address": address, "runtime_env": env, "include_dashboard": False,
-                  "logging_level": "ERROR", "log_to_driver": False}
+        # "local": a Ray of this command's own, even where another runs on the machine.
+        kwargs = {"address": address or "local", "runtime_env": env,
+                  "include_dashboard": False, "logging_level": "ERROR", "log_to_driver": False}
         if address is None:
             kwargs["num_cpus"] = workers or os.cpu_count() or 1
         ray.init(**kwargs)

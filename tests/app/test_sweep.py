@@ -141,3 +141,13 @@ def test_a_failed_point_is_recorded_with_its_error_and_the_rest_runs(tmp_path, c
     listed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"]
     assert sorted(r["status"] for r in listed) == ["failed", "ok"]
     assert "error" in next(r for r in listed if r["status"] == "failed")
+
+
+@pytest.mark.slow
+def test_the_detection_benchmark_on_workers_gives_what_it_gives_in_process():
+    from app.lab.detect_bench import run_detection_benchmark
+
+    kwargs = {"scenes": ("channel", "grasper"), "frames": 5, "observations": ("learned",)}
+    here = run_detection_benchmark(["dis"], **kwargs)
+    there = run_detection_benchmark(["dis"], workers=2, **kwargs)
+    assert here["rows"] == there["rows"] and here["per_frame"] == there["per_frame"]
