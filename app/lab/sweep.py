@@ -172,10 +172,14 @@ def execute(tasks: Sequence[Task], on_result: Callable[[Task, dict], None], *,
         limit = workers or int(ray.cluster_resources().get("CPU", 1))
         waiting, running, tic = list(tasks), {}, time.perf_counter()
         done = failed = 0
-        while waiting or running:
+
+        def fill() -> None:
             while waiting and len(running) < limit:
                 task = waiting.pop(0)
                 running[remote.remote(task)] = task
+
+        fill()
+        while running:
             ready, _ = ray.wait(list(running), num_returns=1)
             for ref in ready:
                 task = running.pop(ref)
@@ -186,6 +190,7 @@ def execute(tasks: Sequence[Task], on_result: Callable[[Task, dict], None], *,
                 on_result(task, outcome)
                 done += 1
                 failed += outcome["status"] == "failed"
+                fill()
                 if progress is not None:
                     rate = done / max(time.perf_counter() - tic, 1e-9)
                     left = (len(waiting) + len(running)) / rate

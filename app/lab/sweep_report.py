@@ -28,7 +28,7 @@ def table(spec: dict, rows: list[dict], metrics: list[str]) -> str:
     """One line per point: its swept parameters, seeds that ran well, mean +- sd."""
     swept = _swept(spec) or list(spec["grid"]) or list(spec.get("zip", {}))
     points = _point_rows(rows)
-    head = f"{'point':<44} {'ok':>5}" + "".join(f" {m[:22]:>24}" for m in metrics)
+    head = f"{'point':<64} {'ok':>5}" + "".join(f" {m[:22]:>24}" for m in metrics)
     lines = [head]
     for p in points:
         cells = ""
@@ -36,7 +36,7 @@ def table(spec: dict, rows: list[dict], metrics: list[str]) -> str:
             value, spread = p.get(m), p.get(m + "_sd")
             text = "-" if value is None else f"{value:.3f} +-{spread:.3f}"
             cells += f" {text:>24}"
-        lines.append(f"{_label(p['params'], swept)[:44]:<44} {p['ok']:>2}/{p['seeds']:<2}{cells}")
+        lines.append(f"{_label(p['params'], swept)[:64]:<64} {p['ok']:>2}/{p['seeds']:<2}{cells}")
     failed = [r for r in rows if r["status"] == "failed"]
     if failed:
         lines.append(f"{len(failed)} failed task(s); the first: seed {failed[0]['seed']}, "
@@ -66,12 +66,14 @@ def plot(spec: dict, rows: list[dict], metric: str, x: str, path: Path) -> None:
     for label, points in sorted(lines.items()):
         xs, means, sds = (np.array(v) for v in zip(*sorted(points), strict=True))
         ax.errorbar(xs, means, yerr=sds, marker="o", capsize=3, label=label)
-    ax.set_xlabel(x)
+    ax.set_xlabel(" with ".join([x] + sorted(together - {x})))
     ax.set_ylabel(f"{metric} (mean +- sd over seeds)")
     ax.grid(alpha=0.3)
     if len(lines) > 1 or others:
         ax.legend(fontsize=8)
-    ax.set_title(f"{spec['kind']} sweep, {len(spec['seeds'])} seeds a point")
+    fixed = ", ".join(f"{k.split('.', 1)[-1]}={v}" for k, v in spec["fixed"].items())
+    ax.set_title(f"{spec['kind']} sweep, {len(spec['seeds'])} seeds a point\n{fixed}",
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
