@@ -37,9 +37,13 @@ class MotionParams:
     inlier_px: float = 0.6  # a sample the model explains to within this is an inlier
     min_inliers: float = 0.35  # a fit below this fraction of usable samples is not reliable
     min_samples: int = 24  # fewer usable samples than this: no fit, the view taken as still
-    still_px: float = 0.02  # a background this still (at every corner) is taken as none
+    # A background this still (at every corner, px/frame) is taken as none: the fit's own
+    # noise on a still view reaches 0.06 px median, 0.14 at the 95th percentile (a still
+    # cavity at 160x120, 600 frames), and the state must not random-walk on it.
+    still_px: float = 0.15
     # The filter's state is carried along only once the motion since it was last carried
-    # moves a corner this far: a warp every frame would blur it by interpolation.
+    # moves a corner this far (a warp every frame would blur it by interpolation); a still
+    # frame forgets what was pending, so that sporadic noise never adds up to a carry.
     carry_px: float = 0.5
 
     def __post_init__(self) -> None:

@@ -348,6 +348,7 @@ class Pipeline:
             return np.zeros_like(flow), background, np.zeros(hidden.shape, bool)
         observed = ~hidden
         if not background.moving:
+            self._pending = IDENTITY.copy()
             return flow, background, observed
         flow = residual_flow(flow, background)
         # The state lags the tissue by the motion not yet carried (under carry_px).

@@ -113,3 +113,19 @@ def test_bad_input():
         SurgicalField("cavity", "middle")
     with pytest.raises(ValueError, match="fps"):
         SurgicalField("cavity", fps=0)
+
+
+def test_a_still_scope_keeps_the_detectors_state_where_it_is():
+    # The motion fit's noise on a still view (0.06 px a frame at a corner) must not add up:
+    # over 300 frames of a bleeding cavity the state is carried by well under a pixel.
+    from core.egomotion import IDENTITY, compose, corner_shift
+
+    field = SurgicalField("cavity", "top-left", seed=3, width=320, height=240)
+    pipeline = Pipeline()
+    carried = IDENTITY.copy()
+    for _ in range(300):
+        result = pipeline.step(field.next_frame().image)
+        if result.background is not None and result.background.moving:
+            carried = compose(result.background.M, carried)
+    assert result.mask.any()  # it bled, and was seen
+    assert corner_shift(carried, pipeline.working_shape) < 1.0
