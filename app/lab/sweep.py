@@ -16,7 +16,6 @@ import subprocess
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
 from app.io.progress import Progress
 from app.lab.sweep_spec import SweepSpec, Task, build
@@ -226,26 +225,3 @@ def run_sweep(spec: SweepSpec, out: Path, *, workers: int | None = None,
                 "seconds": time.perf_counter() - tic}
     finally:
         store.close()
-
-
-def _point_rows(rows: list[dict]) -> list[dict[str, Any]]:
-    """Means and spreads of every metric per point (over its seeds that ran well)."""
-    import numpy as np
-
-    points: dict[str, list[dict]] = {}
-    for row in rows:
-        points.setdefault(json.dumps(row["params"], sort_keys=True), []).append(row)
-    out = []
-    for text, group in points.items():
-        ok = [r for r in group if r["status"] == "ok"]
-        entry: dict[str, Any] = {"params": json.loads(text), "seeds": len(group),
-                                 "ok": len(ok)}
-        names = sorted({k for r in ok for k, v in r["metrics"].items()
-                        if isinstance(v, int | float) and not isinstance(v, bool)})
-        for name in names:
-            values = np.array([r["metrics"][name] for r in ok
-                               if isinstance(r["metrics"].get(name), int | float)], float)
-            entry[name] = float(values.mean()) if values.size else None
-            entry[name + "_sd"] = float(values.std()) if values.size else None
-        out.append(entry)
-    return out

@@ -8,11 +8,32 @@ from typing import Any
 
 import numpy as np
 
-from app.lab.sweep import ResultStore, _point_rows
+from app.lab.sweep import ResultStore
 
-__all__ = ["DEFAULT_METRIC", "plot", "report", "table"]
+__all__ = ["DEFAULT_METRIC", "plot", "point_rows", "report", "table"]
 
 DEFAULT_METRIC = {"suction": "liquid_suctioned_pct", "detect": "mean_iou"}
+
+
+def point_rows(rows: list[dict]) -> list[dict[str, Any]]:
+    """Means and spreads of every metric per point (over its seeds that ran well)."""
+    points: dict[str, list[dict]] = {}
+    for row in rows:
+        points.setdefault(json.dumps(row["params"], sort_keys=True), []).append(row)
+    out = []
+    for text, group in points.items():
+        ok = [r for r in group if r["status"] == "ok"]
+        entry: dict[str, Any] = {"params": json.loads(text), "seeds": len(group),
+                                 "ok": len(ok)}
+        names = sorted({k for r in ok for k, v in r["metrics"].items()
+                        if isinstance(v, int | float) and not isinstance(v, bool)})
+        for name in names:
+            values = np.array([r["metrics"][name] for r in ok
+                               if isinstance(r["metrics"].get(name), int | float)], float)
+            entry[name] = float(values.mean()) if values.size else None
+            entry[name + "_sd"] = float(values.std()) if values.size else None
+        out.append(entry)
+    return out
 
 
 def _swept(spec: dict) -> list[str]:
@@ -27,7 +48,7 @@ def _label(params: dict, names: list[str]) -> str:
 def table(spec: dict, rows: list[dict], metrics: list[str]) -> str:
     """One line per point: its swept parameters, seeds that ran well, mean +- sd."""
     swept = _swept(spec) or list(spec["grid"]) or list(spec.get("zip", {}))
-    points = _point_rows(rows)
+    points = point_rows(rows)
     head = f"{'point':<64} {'ok':>5}" + "".join(f" {m[:22]:>24}" for m in metrics)
     lines = [head]
     for p in points:
@@ -55,7 +76,7 @@ def plot(spec: dict, rows: list[dict], metric: str, x: str, path: Path) -> None:
     together = set(spec.get("zip", {})) if x in spec.get("zip", {}) else {x}
     others = [n for n in _swept(spec) if n not in together]
     lines: dict[str, list[tuple[float, float, float]]] = {}
-    for p in _point_rows(rows):
+    for p in point_rows(rows):
         if p.get(metric) is None or not isinstance(p["params"].get(x), int | float):
             continue
         lines.setdefault(_label(p["params"], others), []).append(
@@ -108,7 +129,3 @@ def report(folder: Path, metric: str | None = None, x: str | None = None,
     out_rows = [{"seed": r["seed"], "status": r["status"], **r["params"], **r["metrics"],
                  **({"error": r["error"]} if r["error"] else {})} for r in rows]
     return {"spec": spec, "rows": out_rows, "table": table(spec, rows, metrics)}
-
-
-def json_line(result: dict) -> str:
-    return json.dumps({"rows": result["rows"]})

@@ -47,10 +47,6 @@ class Task:
                           sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
-    @property
-    def point(self) -> dict[str, Any]:
-        return dict(self.params)
-
 
 @dataclass(frozen=True)
 class SweepSpec:
