@@ -23,6 +23,7 @@ __all__ = ["ArmLost", "RosSession"]
 
 TICK_S = 0.01
 FIRST_FRAME_TIMEOUT_S = 10.0
+CAMERA_INFO_WAIT_S = 2.0  # after the first frame, for camera_info of each eye
 ARM_LOST_S = 0.5  # no measured_cp for this long, at any phase: the arm is gone
 
 
@@ -110,6 +111,13 @@ class RosSession:
             frame = self.camera.read()
             if frame is not None:
                 self.camera.rewind()  # the loop reads it again, as its first
+                # camera_info comes on topics of its own and may lag the first images: give
+                # it a moment before falling back to the file's intrinsics.
+                sides = ("left", "right") if self.camera.stereo else ("left",)
+                until = time.monotonic() + CAMERA_INFO_WAIT_S
+                while any(self.camera.info(s) is None for s in sides) \
+                        and time.monotonic() < until:
+                    time.sleep(0.02)
                 return frame
             time.sleep(0.02)
         raise TimeoutError(f"no stereo frame on /{self.spec.camera_namespace}/left|right/"

@@ -53,7 +53,9 @@ def test_the_stereo_camera_delivers_timestamped_pairs(ral, sim_ros):
     assert 0.0 <= time.monotonic() - frame.time_s < 0.5  # on the clock given, its age kept
     assert [f.index for f in frames] == list(range(len(frames)))
     assert camera.read() is None or camera.read() is None  # nothing new twice in a row
-    K, width, height, baseline_mm = info_to_intrinsics(camera.info("right"))
+    # camera_info has topics of its own: it may come after the first images.
+    right = wait_until(lambda: camera.info("right"), 10, "the right camera_info")
+    K, width, height, baseline_mm = info_to_intrinsics(right)
     registration = json.loads(sim_ros.registration.read_text())
     assert (width, height) == (320, 240)
     assert baseline_mm == pytest.approx(registration["baseline_mm"], rel=1e-6)
