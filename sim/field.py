@@ -17,7 +17,7 @@ from sim.fluid import FluidParams, FluidSim, Sink, Source
 from sim.render import Endoscope
 from sim.scenes import Scene, build_terrain, get_scene
 
-__all__ = ["FieldFrame", "SurgicalField"]
+__all__ = ["FieldFrame", "SurgicalField", "record"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,3 +117,14 @@ class SurgicalField:
         """One camera period: the fluid advances 1/fps, then the camera takes its picture."""
         self.advance(1.0 / self.fps, sinks)
         return self.capture()
+
+
+def record(source, frames: int) -> tuple[list[np.ndarray], dict[int, np.ndarray]]:
+    """`frames` frames of anything with `next_frame()` (a SurgicalField, a sim.scope
+    MovingScope): (images, {frame index: truth mask})."""
+    images, truth = [], {}
+    for t in range(frames):
+        frame = source.next_frame()
+        images.append(frame.image)
+        truth[t] = frame.mask
+    return images, truth

@@ -40,7 +40,7 @@ import numpy as np
 from scipy import special
 
 from sim.appearance import band_noise, pixel_grid
-from sim.field import SurgicalField
+from sim.field import SurgicalField, record
 from sim.scenes import Scene, get_scene
 
 __all__ = ["MOTION_SCENES", "MotionFrame", "MotionScene", "MovingScope", "ScopePose",
@@ -491,10 +491,4 @@ def motion_frames(name: str, frames: int = 61, seed: int = 0, width: int = 640,
                   height: int = 480) -> tuple[list[np.ndarray], dict[int, np.ndarray]]:
     """(images, {frame index: truth mask}) of a motion scene, like
     app.lab.detect_bench.scene_frames."""
-    scope = MovingScope(name, seed=seed, width=width, height=height)
-    images, truth = [], {}
-    for t in range(frames):
-        frame = scope.next_frame()
-        images.append(frame.image)
-        truth[t] = frame.mask
-    return images, truth
+    return record(MovingScope(name, seed=seed, width=width, height=height), frames)

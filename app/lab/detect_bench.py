@@ -14,7 +14,7 @@ import numpy as np
 
 from app.lab.evaluation import METHODS, score_stream
 from core import PipelineConfig
-from sim.field import SurgicalField
+from sim.field import SurgicalField, record
 from sim.scenes import DETECTION_SCENES
 from sim.scope import MOTION_SCENES, motion_frames
 
@@ -35,13 +35,7 @@ def scene_frames(scene: str, frames: int = BENCH_FRAMES, variant: int = 0
     seed = BENCH_SEEDS[scene] + 100 * variant
     if scene in MOTION_SCENES:
         return motion_frames(scene, frames, seed=seed)
-    field = SurgicalField(scene, seed=seed)
-    images, truth = [], {}
-    for t in range(frames):
-        frame = field.next_frame()
-        images.append(frame.image)
-        truth[t] = frame.mask
-    return images, truth
+    return record(SurgicalField(scene, seed=seed), frames)
 
 
 def variant(flow: str, observation: str) -> str:
