@@ -17,6 +17,7 @@ import collections
 import dataclasses
 import enum
 import itertools
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, get_args
@@ -28,6 +29,7 @@ from core.age import pick_points
 from core.control import ControlParams, TrajectoryController
 from core.geometry import apply, lift_path
 from core.masking import shaft_silhouette
+from core.perception import Perception
 from core.pipeline import FrameResult, Pipeline, PipelineConfig
 from core.planner import plan_path
 from core.ports import (
@@ -140,6 +142,10 @@ class LoopConfig:
     frame_stall_s: float = 0.2  # executing with no new frame this long: hold
     max_pose_age_s: float = 0.1  # executing on a measured_cp older than this: hold
     max_tick_gap_s: float = 0.05  # wall clock: a control tick this late: hold
+    # Detect on a thread beside the control ticks (core.perception); None: on a real-time
+    # clock, so that the 100 Hz servo stream never waits on a frame, and inline on a
+    # stepped one, so that a simulated trial replays exactly.
+    detect_on_thread: bool | None = None
     control: ControlParams = ControlParams()  # the step law; the workspace comes from the
     # calibration
 
@@ -210,6 +216,10 @@ class AutonomyLoop:
         self.camera = calibration.camera
         self.pipeline_config = pipeline = pipeline or PipelineConfig()
         self.pipeline = Pipeline(pipeline)
+        # On the wall clock the detector runs beside the control ticks, never inside one.
+        threaded = config.detect_on_thread
+        self.perception = Perception(self.pipeline, clock.realtime if threaded is None
+                                     else threaded)
         probe_mm = config.probe_mm
         self.control_params = dataclasses.replace(
             config.control, probe=probe_mm > 0, probe_depth_m=max(probe_mm, 1e-6) / 1000.0,
@@ -232,6 +242,7 @@ class AutonomyLoop:
         self._veto_until_s = -np.inf
         self._last_step_s: float | None = None
         self._last_frame_s: float | None = None
+        self._last_see_s = 0.0  # how long the last step spent on its frame (wall clock)
         self._last_skip: str | None = None
         self._descent_mm: np.ndarray | None = None  # closed loop, per input pixel
         self._passed: np.ndarray | None = None  # pixels the last executed path swept
@@ -266,11 +277,13 @@ class AutonomyLoop:
         if self.phase is Phase.EXECUTING:
             if self.clock.realtime and late and late > self.config.max_tick_gap_s:
                 self._fault(f"control tick {1000 * late:.0f} ms after the last (limit "
-                            f"{1000 * self.config.max_tick_gap_s:.0f} ms)", now)
+                            f"{1000 * self.config.max_tick_gap_s:.0f} ms; that tick spent "
+                            f"{1000 * self._last_see_s:.0f} ms on its frame)", now)
             else:
                 self._control(now)
         elif self.resting:
             self._rest(now)
+        began = time.perf_counter()
         frame = self.frames.read()
         if frame is not None:
             self._last_frame_s = now
@@ -279,6 +292,10 @@ class AutonomyLoop:
               and now - self._last_frame_s > self.config.frame_stall_s):
             self._fault(f"no camera frame for {1000 * (now - self._last_frame_s):.0f} ms "
                         f"(limit {1000 * self.config.frame_stall_s:.0f} ms)", now)
+        seen = self.perception.poll()
+        if seen is not None:
+            self._seen(*seen, now)
+        self._last_see_s = time.perf_counter() - began
         if self.phase is Phase.PROPOSED:
             self._decide(now)
 
@@ -300,6 +317,7 @@ class AutonomyLoop:
         now = self.clock.now_s()
         self._halt(now)
         self.phase = Phase.DONE
+        self.perception.close()
         self._emit("stop", now, reason=reason)
 
     # -- internals: control ---------------------------------------------------------------
@@ -452,7 +470,11 @@ class AutonomyLoop:
             self._take_reference(frame, ignore, now)
         if self.phase in (Phase.HOLDING, Phase.DONE):
             return  # the paper's trial detects no more once it has executed
-        result = self.pipeline.step(frame.image, ignore=ignore)
+        self.perception.submit(frame, ignore)
+
+    def _seen(self, frame: Frame, ignore: np.ndarray | None, result: FrameResult,
+              now: float) -> None:
+        """A frame's detection, done (inline, or on the detector's thread since)."""
         self.last_result = result
         if self.phase is not Phase.DETECTING or now < self._veto_until_s:
             return

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -17,7 +18,7 @@ from sim.fluid import FluidParams, FluidSim, Sink, Source
 from sim.render import Endoscope
 from sim.scenes import Scene, build_terrain, get_scene
 
-__all__ = ["FieldFrame", "SurgicalField", "record"]
+__all__ = ["FieldFrame", "FluidSnapshot", "SurgicalField", "record"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -32,6 +33,14 @@ class FieldFrame:
     flow_px: np.ndarray
     tool_mask: np.ndarray
     depth_mm: np.ndarray
+
+
+class FluidSnapshot(NamedTuple):
+    """The blood at one instant: depth (H, W) mm, velocity (H, W, 2) mm/s, time s."""
+
+    depth_mm: np.ndarray
+    velocity_mm_s: np.ndarray
+    time_s: float
 
 
 class _Flicker:
@@ -97,21 +106,30 @@ class SurgicalField:
         """Let dt_s of simulated time pass (the fluid sub-steps as it must)."""
         self.fluid.step(dt_s, sinks)
 
+    def snapshot(self) -> FluidSnapshot:
+        """The blood as it is now, copied: what a capture on another thread renders while
+        the fluid goes on."""
+        return FluidSnapshot(self.fluid.depth_mm, self.fluid.velocity_mm_s(), self.time_s)
+
     def capture(self, right: bool = False,
-                shafts_mm: Sequence[tuple[np.ndarray, np.ndarray, float]] = ()) -> FieldFrame:
+                shafts_mm: Sequence[tuple[np.ndarray, np.ndarray, float]] = (),
+                blood: FluidSnapshot | None = None) -> FieldFrame:
         """The camera's picture of the field now (the right camera of the pair if asked).
 
         A left capture starts a new frame (new exposure gain, texture phase); a right
         capture reuses the last left frame's gain so the pair is one exposure. `shafts_mm`
         are instruments in view ((start, end, radius) in world mm), e.g. the arm's tool.
+        `blood` renders a `snapshot()` instead of the fluid now: captures may then run on
+        one thread while the fluid steps on another.
         """
+        blood = blood or self.snapshot()
         if not right:
             self.gain = self._flicker.next()
             self.frame_index += 1
-        out = self.endoscope.render(self.fluid.depth_mm, self.fluid.velocity_mm_s(),
-                                    self.frame_index, self.gain, self._twinkle, self._noise,
-                                    self.fps, right=right, shafts_mm=shafts_mm)
-        return FieldFrame(self.frame_index - 1, self.time_s, **out)
+        out = self.endoscope.render(blood.depth_mm, blood.velocity_mm_s, self.frame_index,
+                                    self.gain, self._twinkle, self._noise, self.fps,
+                                    right=right, shafts_mm=shafts_mm)
+        return FieldFrame(self.frame_index - 1, blood.time_s, **out)
 
     def next_frame(self, sinks: Sequence[Sink] = ()) -> FieldFrame:
         """One camera period: the fluid advances 1/fps, then the camera takes its picture."""

@@ -7,13 +7,17 @@
 - the stereo endoscope on `/<camera>/left|right/image_raw` (bgr8) and `camera_info`, 30 Hz;
 - the suction valve on `/<arm>/suction` (std_msgs/Bool): the tip drinks only while open;
 - the ground truth on `/clearfield_sim/ground_truth` (std_msgs/String, JSON with
-  `injected_ml`, `removed_ml`, `remaining_ml`, `time_s`, `max_penetration_mm`), about
-  10 Hz, for tests and benchmarks only: the app never reads it;
+  `injected_ml`, `removed_ml`, `remaining_ml`, `time_s`, `max_penetration_mm`, the
+  camera's `frames_published` and `frames_dropped`, and `lag_s`, how far the simulation fell
+  behind real time), about 10 Hz, for tests and benchmarks only: the app never reads it;
 - fault injection on `/clearfield_sim/inject` (std_msgs/String: `freeze_camera`,
   `thaw_camera`, `fault_arm`), for tests.
 
 Commands arrive on rospy's threads and are applied by the simulation's own thread, in
-order, between two 10 ms steps (PyBullet is not thread-safe).
+order, between two 10 ms steps (PyBullet is not thread-safe). The camera renders on a
+thread of its own, from a copy of the blood taken at the exposure, so the arm's 100 Hz does
+not wait on pictures: as a real endoscope's driver would, a frame not yet rendered when the
+next is exposed is dropped (the ground truth counts them), and the arm keeps its time.
 """
 
 from __future__ import annotations
@@ -111,6 +115,9 @@ class SimRosNode:
         ral.subscriber("/clearfield_sim/inject", String,
                        lambda m: self._commands.append(("inject", m.data)))
         self.camera_frozen = False
+        self.frames_published = self.frames_dropped = 0
+        self._exposure = None  # (stamp, FluidSnapshot, shafts): the frame to render next
+        self._exposed = threading.Condition()
 
     # -- commands (the simulation's thread) -------------------------------------------------
     def _apply(self, kind: str, value) -> None:
@@ -175,10 +182,29 @@ class SimRosNode:
                                                             state.is_busy)
         self.pub["operating_state"].publish(message)
 
-    def _publish_images(self, stamp) -> None:
-        shafts = self.world.shafts_mm()
-        left = self.field.capture(shafts_mm=shafts).image
-        right = self.field.capture(right=True, shafts_mm=shafts).image
+    def _expose(self, stamp) -> None:
+        """The simulation's thread: the blood and the tool as they are now, for the camera."""
+        exposure = (stamp, self.field.snapshot(), self.world.shafts_mm())
+        with self._exposed:
+            if self._exposure is not None:
+                self.frames_dropped += 1
+            self._exposure = exposure
+            self._exposed.notify()
+
+    def _camera_loop(self) -> None:
+        """The camera's thread: render and publish each exposure, the newest when behind."""
+        while True:
+            with self._exposed:
+                self._exposed.wait_for(lambda: self._exposure is not None
+                                       or self._stop.is_set())
+                if self._stop.is_set():
+                    return
+                exposure, self._exposure = self._exposure, None
+            self._publish_images(*exposure)
+
+    def _publish_images(self, stamp, blood, shafts) -> None:
+        left = self.field.capture(shafts_mm=shafts, blood=blood).image
+        right = self.field.capture(right=True, shafts_mm=shafts, blood=blood).image
         intrinsics = self.field.endoscope.intrinsics
         baseline_m = self.field.endoscope.baseline_mm / 1000.0
         for side, image, tx in (("left", left, 0.0), ("right", right, -baseline_m)):
@@ -199,6 +225,7 @@ class SimRosNode:
             fx = K[0, 0]
             info.P = [fx, 0.0, K[0, 2], tx * fx, 0.0, K[1, 1], K[1, 2], 0.0, 0.0, 0.0, 1.0, 0.0]
             self.pub[f"{side}_info"].publish(info)
+        self.frames_published += 1
 
     def truth(self) -> dict:
         fluid = self.field.fluid
@@ -207,6 +234,8 @@ class SimRosNode:
                 "max_penetration_mm": self.world.max_penetration_mm,
                 "valve_open": self.world.valve.is_open, "fault": self.fault_reason,
                 "bleeding": self.world.clock.now_s() >= self.bleed_after_s,
+                "frames_published": self.frames_published,
+                "frames_dropped": self.frames_dropped, "lag_s": self.lag_s,
                 **self.servo_figures()}
 
     def servo_figures(self) -> dict:
@@ -234,6 +263,15 @@ class SimRosNode:
         self.ticks += 1
 
     def run(self, duration_s: float | None = None) -> None:
+        camera = threading.Thread(target=self._camera_loop, name="camera", daemon=True)
+        camera.start()
+        try:
+            self._run(duration_s)
+        finally:
+            self.stop()
+            camera.join(timeout=5.0)
+
+    def _run(self, duration_s: float | None) -> None:
         start = time.monotonic()
         next_state = next_truth = next_frame = 0.0
         self._state_due = True
@@ -257,7 +295,7 @@ class SimRosNode:
                 next_state = sim_s + STATE_PERIOD_S
             if sim_s >= next_frame:
                 if not self.camera_frozen:
-                    self._publish_images(stamp)
+                    self._expose(stamp)
                 next_frame += 1.0 / self.field.fps
             if sim_s >= next_truth:
                 self.pub["truth"].publish(self._String(data=json.dumps(self.truth())))
@@ -265,6 +303,8 @@ class SimRosNode:
 
     def stop(self) -> None:
         self._stop.set()
+        with self._exposed:
+            self._exposed.notify_all()
 
     def close(self) -> None:
         self.ral.close()

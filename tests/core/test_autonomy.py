@@ -24,7 +24,9 @@ def make_loop(hook=auto_approve, mode="paper", realtime=False, stall_at=None, de
     fake_arm = FakeArm(clock=clock.now_s, **arm_kwargs) if arm else None
     loop = AutonomyLoop(ScriptedCamera(clock, FRAMES, stall_at=stall_at), calibration(), clock,
                         arm=fake_arm, depth=FlatDepth(depth_mm), valve=valve or FakeValve(),
-                        config=LoopConfig(mode=mode), hook=hook)
+                        # A manual clock that calls itself real time: detected inline,
+                        # as the steps come faster than any wall clock's.
+                        config=LoopConfig(mode=mode, detect_on_thread=False), hook=hook)
     return loop, clock, fake_arm
 
 

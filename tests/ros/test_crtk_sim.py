@@ -99,17 +99,35 @@ def test_the_valve_and_the_ground_truth(arm, ral):
 
 def test_images_and_camera_info(ral, sim_ros):
     from sensor_msgs.msg import CameraInfo, Image
+    from std_msgs.msg import String
 
     seen: dict[str, list] = {"left": [], "right": [], "info": []}
+    truths: list[dict] = []
     ral.subscriber("/endoscope/left/image_raw", Image, lambda m: seen["left"].append(m))
     ral.subscriber("/endoscope/right/image_raw", Image, lambda m: seen["right"].append(m))
     ral.subscriber("/endoscope/right/camera_info", CameraInfo,
                    lambda m: seen["info"].append(m))
+    ral.subscriber("/clearfield_sim/ground_truth", String,
+                   lambda m: truths.append((len(seen["left"]), json.loads(m.data))))
     wait_until(lambda: len(seen["left"]) >= 10 and seen["right"] and seen["info"], 30,
                "ten frames")
-    stamps = [m.header.stamp.to_sec() for m in seen["left"][-10:]]
-    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
-    assert 20.0 < rate < 40.0, rate  # 30 frames/s
+    wait_until(lambda: truths and truths[-1][1]["time_s"] > truths[0][1]["time_s"] + 2.0, 30,
+               "two seconds of the simulation's time")
+    (seen0, t0), (seen1, t1) = truths[0], truths[-1]
+    # The camera exposes at 30 Hz of the simulation's clock: a frame it could not render
+    # before the next was exposed is dropped and counted (the arm's 100 Hz never waits on
+    # pictures). What it published, the test received.
+    exposed = (t1["frames_published"] + t1["frames_dropped"]
+               - t0["frames_published"] - t0["frames_dropped"])
+    rate = exposed / (t1["time_s"] - t0["time_s"])
+    assert 27.0 < rate < 33.0, rate
+    published = t1["frames_published"] - t0["frames_published"]
+    assert abs((seen1 - seen0) - published) <= 3, (seen1 - seen0, published)
+    stamps = [m.header.stamp.to_sec() for m in seen["left"]]
+    assert all(np.diff(stamps) > 0)
+    print(f"camera: {rate:.1f} exposures per simulated second, {published} published, "
+          f"{t1['frames_dropped'] - t0['frames_dropped']} dropped; the simulation "
+          f"{t1['lag_s']:.2f} s behind real time")
     image = seen["left"][-1]
     assert image.encoding == "bgr8" and len(image.data) == image.height * image.step
     info = seen["info"][-1]

@@ -63,9 +63,11 @@ def test_a_closed_loop_trial_over_ros(roscore, ral, tmp_path):
         approved, started, first = [], time.monotonic(), True
         while time.monotonic() - started < 150:
             truth = truths[-1]
-            if truth["injected_ml"] > 45 and truth["remaining_ml"] < 0.05 * truth[
+            if truth["injected_ml"] > 45 and truth["removed_ml"] >= 0.95 * truth[
                     "injected_ml"]:
                 break
+            if api.get("/api/state").json()["fault"]:
+                break  # the loop held the arm by itself: nothing more will come
             current = api.get("/api/proposals/current")
             if current.status_code == 200 and current.json()["id"] not in approved:
                 if first:  # nothing has moved, nor sucked, before the first approval
@@ -99,9 +101,19 @@ def test_a_closed_loop_trial_over_ros(roscore, ral, tmp_path):
         assert trial["status"] in ("running", "done"), trial
         assert all(e["actor"] == "operator" for e in events if e["kind"] == "approve")
         assert not [e for e in events if e["actor"] == "dead-man"]  # watched throughout
-        assert removed_pct >= 95.0, (removed_pct, setup.serve.log.read_text()[-3000:])
+        if removed_pct < 95.0:
+            pytest.fail(f"removed {removed_pct:.1f} %, not 95 %\n{_story(events)}\nstate: "
+                        f"{json.dumps(api.get('/api/state').json())[:3000]}\nserver: "
+                        f"{setup.serve.log.read_text()[-3000:]}", pytrace=False)
     finally:
         setup.close()
+
+
+def _story(events: list[dict]) -> str:
+    """The trial's events, a line each: what a failed run's reader needs first."""
+    return "\n".join(f"{e['at']:.2f} {e['kind']} {e.get('proposal_id') or ''} "
+                     f"{json.dumps(e.get('details') or e.get('data') or '')[:160]}"
+                     for e in events[-40:])
 
 
 class Dashboard:
