@@ -60,8 +60,8 @@ class Perception:
             self._changed.notify()
 
     def poll(self) -> tuple[Any, np.ndarray | None, FrameResult] | None:
-        """The oldest finished (frame, ignore, result), or None; a detector's error is
-        raised here, on the caller's thread."""
+        """The finished (frame, ignore, result) not yet taken, or None; a detector's error
+        is raised here, on the caller's thread."""
         with self._changed:
             if self._error is not None:
                 error, self._error = self._error, None

@@ -26,6 +26,7 @@ import collections
 import json
 import threading
 import time
+import traceback
 
 import numpy as np
 
@@ -200,7 +201,12 @@ class SimRosNode:
                 if self._stop.is_set():
                     return
                 exposure, self._exposure = self._exposure, None
-            self._publish_images(*exposure)
+            try:
+                self._publish_images(*exposure)
+            except Exception:  # a camera that died takes the simulator down, said
+                traceback.print_exc()
+                self.stop()
+                return
 
     def _publish_images(self, stamp, blood, shafts) -> None:
         left = self.field.capture(shafts_mm=shafts, blood=blood).image
