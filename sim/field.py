@@ -122,7 +122,8 @@ class SurgicalField:
         `blood` renders a `snapshot()` instead of the fluid now: captures may then run on
         one thread while the fluid steps on another.
         """
-        blood = blood or self.snapshot()
+        if blood is None:
+            blood = self.snapshot()
         if not right:
             self.gain = self._flicker.next()
             self.frame_index += 1

@@ -111,9 +111,8 @@ def test_a_closed_loop_trial_over_ros(roscore, ral, tmp_path):
 
 def _story(events: list[dict]) -> str:
     """The trial's events, a line each: what a failed run's reader needs first."""
-    return "\n".join(f"{e['at']:.2f} {e['kind']} {e.get('proposal_id') or ''} "
-                     f"{json.dumps(e.get('details') or e.get('data') or '')[:160]}"
-                     for e in events[-40:])
+    return "\n".join(f"{e['time_s'] or 0.0:7.2f} s {e['kind']} {e['proposal_id'] or ''} "
+                     f"{json.dumps(e['detail'])[:160]}" for e in events[-40:])
 
 
 class Dashboard:
