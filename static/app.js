@@ -6,7 +6,7 @@ const $ = (id) => document.getElementById(id);
 const TOKEN_KEY = "clearfield-token";
 const ui = {
   state: null, token: null, lastEvent: 0, feedTimes: [], latencies: [],
-  layers: null, layerImage: null, frame: null, header: null, busy: false,
+  layers: null, layerImage: null, frame: null, header: null, busy: false, observer: false,
 };
 
 // -- the token: from the URL's fragment once, then kept for this browser session ---------
@@ -164,8 +164,8 @@ function showState(state) {
   $("phase-text").textContent = state.phase_text || "";
   const p = state.proposal, open = p && p.status === "open";
   const advisory = Boolean(state.session && state.session.advisory);
-  $("approve").disabled = !open || ui.busy || advisory;
-  $("veto").disabled = !open || ui.busy;
+  $("approve").disabled = !open || ui.busy || advisory || ui.observer;
+  $("veto").disabled = !open || ui.busy || ui.observer;
   const box = $("proposal");
   if (!p) {
     box.className = "proposal empty"; box.textContent = "No trajectory proposed.";
@@ -300,7 +300,15 @@ async function start() {
   }
   try {
     const me = await api("POST", "/api/session");
-    $("who").textContent = `signed in as ${me.name}`;
+    // An observer watches: the server refuses their decisions and aborts, and their
+    // dashboard keeps no execution going (the dead-man counts a surgeon's only).
+    ui.observer = me.role === "observer";
+    $("who").textContent = ui.observer ? `watching as ${me.name} (observer)` : `signed in as ${me.name}`;
+    if (ui.observer) {
+      $("abort").disabled = true;
+      $("abort").title = "An observer cannot abort: a surgeon's dashboard must be open";
+      $("new-trial").hidden = true;
+    }
   } catch (error) {
     sessionStorage.removeItem(TOKEN_KEY);
     say(`The access token was refused (${error.message}). Open the address clearfield serve printed.`, "error");

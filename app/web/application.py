@@ -22,6 +22,7 @@ from app.web.frames import FrameHub
 from app.web.guard import Guard
 from app.web.settings import Settings
 from app.web.store import Store
+from app.web.streams import Streams
 from app.web.supervisor import TRIAL_SCENES, Supervisor
 from app.web.users import Credentials
 from core.autonomy import MODES
@@ -66,7 +67,11 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
                                 settings.cooldown_s, spec=settings.spec)
 
     credentials = Credentials(settings.token, settings.db_path)
-    heartbeats = Heartbeats()
+    heartbeats = Heartbeats(valid=credentials.valid)
+    # Streams (live channels, MJPEG feeds, 3D views) hold at most half the connections the
+    # server takes: whatever is open, an abort finds a connection (app.web.connections).
+    from app.web.connections import connection_cap
+    streams = Streams(total=min(Streams().total, max(2, connection_cap()[0] // 2)))
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -91,7 +96,7 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
                   description=API_DESCRIPTION)
     app.state.settings, app.state.supervisor, app.state.hub = settings, supervisor, hub
     app.state.viser_port, app.state.credentials = viser_port, credentials
-    app.state.heartbeats = heartbeats
+    app.state.heartbeats, app.state.streams = heartbeats, streams
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.hosts)
     app.add_middleware(Guard, credentials=credentials)  # outermost: before any body is read
 

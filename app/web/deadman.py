@@ -1,7 +1,10 @@
-"""The dead-man on the supervisor: while an execution runs, at least one authenticated
-dashboard must be connected and answering (the text "alive" on the live channel, four
-times a second); when none has answered for `limit_s`, the arm holds and the execution
-ends, recorded as an abort by "dead-man" with the reason.
+"""The dead-man on the supervisor: while an execution runs, at least one dashboard of a
+credential that may abort (a surgeon's, still active) must be connected and answering:
+the text "alive" on the live channel four times a second, and an "ack" for each frame it
+is sent. When none has answered for `limit_s`, the arm holds and the execution ends,
+recorded as an abort by "dead-man". Each live channel has a heartbeat of its own: an
+observer's dashboard, one that acknowledges no frame, or one whose credential was revoked
+keeps nothing alive.
 
 CRTK has no deadline of its own (the last setpoint stays in force), so a supervisor that
 nobody watches must stop by itself. On by default for a real arm (`serve --arm ros`),
@@ -13,24 +16,96 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
-__all__ = ["DeadMan", "Heartbeats"]
+from app.web.users import Grant
+
+__all__ = ["DeadMan", "Heartbeat", "Heartbeats"]
 
 log = logging.getLogger("clearfield.deadman")
 ACTOR = "dead-man"
 
 
+class Heartbeat:
+    """One dashboard's live channel: whose it is, when it last said "alive", and since when
+    a frame it was sent waits for its "ack" (monotonic seconds)."""
+
+    def __init__(self, grant: Grant) -> None:
+        self.grant = grant
+        self.alive_s: float | None = None
+        self.unacked_since_s: float | None = None
+
+    def alive(self) -> None:
+        self.alive_s = time.monotonic()
+
+    def sent(self) -> None:
+        if self.unacked_since_s is None:
+            self.unacked_since_s = time.monotonic()
+
+    def acked(self) -> None:
+        self.unacked_since_s = None
+
+    def age_s(self, now_s: float) -> float:
+        """How long this dashboard has not been answering: since its last "alive", or
+        since the frame it has not acknowledged, whichever is longer."""
+        if self.alive_s is None:
+            return float("inf")
+        age = now_s - self.alive_s
+        if self.unacked_since_s is not None:
+            age = max(age, now_s - self.unacked_since_s)
+        return age
+
+
 class Heartbeats:
-    """When a dashboard last answered (monotonic seconds)."""
+    """The dashboards connected, each with its own heartbeat.
 
-    def __init__(self) -> None:
-        self.last_s: float | None = None
+    Args:
+        valid: whether a grant still holds (`Credentials.valid`); a dashboard whose
+            credential was revoked, issued anew or expired keeps nothing alive.
+    """
 
-    def beat(self) -> None:
-        self.last_s = time.monotonic()
+    def __init__(self, valid: Callable[[Grant], bool] = lambda grant: True) -> None:
+        self.valid = valid
+        self._beats: set[Heartbeat] = set()
+        self._lock = threading.Lock()
+
+    def connect(self, grant: Grant) -> Heartbeat:
+        beat = Heartbeat(grant)
+        with self._lock:
+            self._beats.add(beat)
+        return beat
+
+    def disconnect(self, beat: Heartbeat) -> None:
+        with self._lock:
+            self._beats.discard(beat)
 
     def age_s(self) -> float:
-        return float("inf") if self.last_s is None else time.monotonic() - self.last_s
+        """How long no dashboard that counts has answered: the freshest of those whose
+        credential is active and may decide (an observer's does not), which say "alive"
+        and acknowledge their frames; infinite when there is none."""
+        now = time.monotonic()
+        with self._lock:
+            beats = list(self._beats)
+        ages = [b.age_s(now) for b in beats if b.grant.may_decide and self.valid(b.grant)]
+        return min(ages, default=float("inf"))
+
+    def describe(self) -> str:
+        """Who is connected, for the log when the dead-man holds."""
+        now = time.monotonic()
+        with self._lock:
+            beats = list(self._beats)
+        if not beats:
+            return "no dashboard connected"
+
+        def one(b: Heartbeat) -> str:
+            valid = "" if self.valid(b.grant) else ", no longer valid"
+            seen = "never answered" if b.alive_s is None else \
+                f"alive {now - b.alive_s:.2f} s ago"
+            unacked = "" if b.unacked_since_s is None else \
+                f", a frame unacknowledged for {now - b.unacked_since_s:.2f} s"
+            return f"{b.grant.name} ({b.grant.role}{valid}): {seen}{unacked}"
+
+        return "; ".join(one(b) for b in beats)
 
 
 class DeadMan:
@@ -72,6 +147,7 @@ class DeadMan:
                 result = self.supervisor.abort(ACTOR)
                 if result.get("aborted"):
                     seen = "never" if age == float("inf") else f"{age:.2f} s ago"
-                    log.warning("no dashboard has answered (last %s): the arm holds (%s)",
-                                seen, result.get("proposal_id"))
+                    log.warning("no surgeon's dashboard has answered (last %s): the arm holds "
+                                "(%s); %s", seen, result.get("proposal_id"),
+                                self.heartbeats.describe())
                     self.holds.append({**result, "heartbeat_age_s": age})

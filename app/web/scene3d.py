@@ -386,22 +386,26 @@ class FieldView3D:
         self._frame_index = frame.index
 
 
-def start_viser(host: str = "127.0.0.1", port: int = 8080,
-                verbose: bool = False) -> viser.ViserServer:
+def start_viser(host: str = "127.0.0.1", port: int = 8080, verbose: bool = False,
+                key: str | None = None) -> viser.ViserServer:
     """A viser server for the 3D view, ready to be embedded in the dashboard.
 
     Viser serves its own web client on `port` (HTTP and WebSocket); viser takes the next
     free port when that one is busy, so read `server.get_port()` for the iframe's URL. It
-    has no authentication of its own: keep it on 127.0.0.1, or set `show_image=False` in
-    `ViewParams` to keep the endoscope video off it. Viser's share button (a public
-    tunnel) is hidden and its control panel starts minimised. `server.stop()` ends it.
+    has no authentication of its own: give it `key` (app.web.view_gate), and it answers
+    only requests that carry it (the app's proxy, /viser/); keep it on 127.0.0.1 too.
+    Viser's share button (a public tunnel) is hidden and its control panel starts
+    minimised. `server.stop()` ends it.
 
     Args:
         host: the address to bind.
         port: the port to bind (0: any free one).
         verbose: let viser log.
+        key: the proxy's key; None leaves viser open to whoever reaches the port (tests).
     """
-    server = viser.ViserServer(host=host, port=port, verbose=verbose)
+    from app.web.view_gate import start_gated
+
+    server = start_gated(lambda: viser.ViserServer(host=host, port=port, verbose=verbose), key)
     server.gui.configure_theme(show_logo=False, show_share_button=False)
     server.gui.main_panel.minimize()  # the scene fills the dashboard's frame
     server.scene.set_up_direction("-z")

@@ -78,6 +78,7 @@ def _cmd(args: argparse.Namespace) -> int:
     spec = SourceSpec(args.source, args.right, arm, args.loop, args.calibration,
                       args.arm_namespace, args.camera_namespace)
     spec.check()
+    spec.probe()  # a source or calibration that cannot be used stops here, before the server
     trial = TrialRequest(scene=args.scene, injection=args.injection, seed=args.seed,
                          mode=args.mode, realtime=not args.headless)
     if spec.simulated:
@@ -101,10 +102,11 @@ def make_view(settings: Settings):
     import functools
 
     from app.web.scene3d import FieldView3D, ViewParams, start_viser
+    from app.web.view_gate import view_key
 
-    # Loopback only, whatever --host says: the dashboard reaches it through /viser/, which
-    # needs the token (app.web.api.viser_proxy).
-    viser_server = start_viser("127.0.0.1", settings.viser_port)
+    # Loopback only, whatever --host says, and gated: viser answers only the app's /viser/,
+    # which needs the token (app.web.api.viser_proxy, app.web.view_gate).
+    viser_server = start_viser("127.0.0.1", settings.viser_port, key=view_key(settings.token))
     factory = functools.partial(FieldView3D, params=ViewParams(
         show_image=settings.show_3d_image))
     return _LazyView(viser_server, factory), viser_server

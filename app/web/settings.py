@@ -82,9 +82,10 @@ class Settings:
 
     @property
     def session_value(self) -> str:
-        """The operator's session cookie: derived from the token, never the token itself."""
-        from app.web.users import OPERATOR, session_cookie
-        return session_cookie(self.token, OPERATOR)
+        """An operator's session cookie, issued now: derived from the token, never the token
+        itself (benchmarks and tests; the dashboard gets its own from POST /api/session)."""
+        from app.web.users import OPERATOR, digest, session_cookie
+        return session_cookie(self.token, OPERATOR, digest(self.token))
 
     @property
     def dashboard_url(self) -> str:

@@ -18,6 +18,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from app.web.api.viser_proxy import blocked
 from app.web.serve import ServerThread, build
 from app.web.settings import Settings
+from app.web.view_gate import GATE_HEADER, view_key
 from tests.app.conftest import AUTH, TOKEN
 
 PROTOCOL = f"viser-v{viser.__version__}"
@@ -73,8 +74,10 @@ def test_the_3d_view_needs_the_token_and_cannot_open_a_tunnel(view_server):
     ws_url = f"ws://{server.host}:{server.port}/viser"
     assert asyncio.run(_send_share(ws_url, headers)) > 0  # relayed: viser's scene arrives
     assert shares == []  # the share request never reached viser
-    # The same message sent to viser itself would have opened a tunnel: the check matters.
-    asyncio.run(_send_share(f"ws://127.0.0.1:{viser_server.get_port()}", {}))
+    # The same message sent to viser itself (with the proxy's key, which only the app
+    # has) would have opened a tunnel: the check matters.
+    key = {GATE_HEADER: view_key(TOKEN)}
+    asyncio.run(_send_share(f"ws://127.0.0.1:{viser_server.get_port()}", key))
     deadline = time.monotonic() + 5
     while not shares and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -93,6 +96,50 @@ def test_the_3d_views_socket_refuses_strangers(view_server):
     for headers in ({}, {"Origin": "http://evil.example"}):
         with pytest.raises((InvalidStatus, ConnectionClosed)):  # refused: no data
             asyncio.run(attempt(headers))
+
+
+def test_the_3d_views_own_port_answers_only_the_proxy(view_server):
+    """Issue 24, finding 3: a WebSocket straight to viser's port, from another process or a
+    web page the surgeon opens, with a foreign Origin and no token, got the endoscope's
+    frames. Now viser answers only requests that carry the proxy's key."""
+    server, viser_server, _ = view_server
+    direct = f"127.0.0.1:{viser_server.get_port()}"
+
+    async def frames(headers: dict) -> int:
+        received = 0
+        async with connect(f"ws://{direct}", subprotocols=[PROTOCOL],
+                           additional_headers=headers, open_timeout=10) as ws:
+            try:
+                while True:
+                    await asyncio.wait_for(ws.recv(), 2)
+                    received += 1
+            except (TimeoutError, ConnectionClosed):
+                return received
+
+    for headers in ({}, {"Origin": "http://evil.example"}, {GATE_HEADER: "guess"},
+                    {GATE_HEADER: view_key("another-server-token-0123456789abcdef")}):
+        with pytest.raises(InvalidStatus) as refused:
+            asyncio.run(frames(headers))
+        assert refused.value.response.status_code == 403
+        assert httpx.get(f"http://{direct}/", headers=headers).status_code == 403
+    # The key, which only the app's proxy has, is what it takes (and the proxy works).
+    assert asyncio.run(frames({GATE_HEADER: view_key(TOKEN)})) > 0
+    assert httpx.get(f"http://{direct}/", headers={GATE_HEADER: view_key(TOKEN)}
+                     ).status_code == 200
+    assert httpx.get(f"{server.url}/viser/", headers=AUTH).status_code == 200
+
+
+def test_an_ungated_view_stays_open_beside_a_gated_one():
+    """The gate belongs to the server it was started with: a test's own viser keeps none."""
+    from app.web.scene3d import start_viser
+
+    gated, plain = start_viser(port=0, key=view_key(TOKEN)), start_viser(port=0)
+    try:
+        assert httpx.get(f"http://127.0.0.1:{gated.get_port()}/").status_code == 403
+        assert httpx.get(f"http://127.0.0.1:{plain.get_port()}/").status_code == 200
+    finally:
+        gated.stop()
+        plain.stop()
 
 
 def test_no_3d_image_keeps_the_frame_off_the_view(tmp_path):

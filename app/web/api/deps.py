@@ -1,4 +1,5 @@
-"""What every route needs: the session, and who is asking (their credential's name)."""
+"""What every route needs: the session, and who is asking (their credential's name, or its
+whole grant for a stream that must close when the credential goes)."""
 
 from __future__ import annotations
 
@@ -9,11 +10,10 @@ from fastapi import Depends, HTTPException, Request, WebSocket, status
 from app.web.guard import COOKIE
 from app.web.settings import Settings
 from app.web.supervisor import Supervisor
-from app.web.users import Credentials
+from app.web.users import Credentials, Grant
 
-__all__ = ["COOKIE", "Actor", "Reader", "ReaderName", "SettingsDep", "SupervisorDep",
-           "Writer", "check_websocket"]
-
+__all__ = ["COOKIE", "Actor", "Decider", "Reader", "ReaderGrant", "ReaderName", "SettingsDep",
+           "SupervisorDep", "Writer", "WriterGrant", "check_websocket", "websocket_grant"]
 
 
 def get_settings(request: Request) -> Settings:
@@ -43,53 +43,80 @@ def _refuse(missing: bool) -> HTTPException:
     return HTTPException(status.HTTP_403_FORBIDDEN, "the access token is not valid")
 
 
-def require_writer(request: Request) -> str:
-    """Requests that change anything: a token, as a bearer header only; its name."""
+def writer_grant(request: Request) -> Grant:
+    """Requests that change anything: a token, as a bearer header only."""
     token = _bearer(request.headers.get("authorization"))
     if token is None:
         raise _refuse(missing=True)
-    name = get_credentials(request).identify(token)
-    if name is None:
+    grant = get_credentials(request).grant(token)
+    if grant is None:
         raise _refuse(missing=False)
-    return name
+    return grant
 
 
-def reader_name(credentials: Credentials, authorization: str | None,
-                cookie: str | None) -> str | bool | None:
-    """The name of whoever reads: a bearer token, else the dashboard's session cookie.
+def require_writer(request: Request) -> str:
+    """A token, as a bearer header only; its name (any role: an observer may open a
+    session cookie with it)."""
+    return writer_grant(request).name
+
+
+def require_decider(request: Request) -> str:
+    """Decisions and aborts: a token whose credential may decide (a surgeon's); its name."""
+    grant = writer_grant(request)
+    if not grant.may_decide:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, f"{grant.name!r} is an {grant.role}: "
+                            "they may watch, not decide or abort")
+    return grant.name
+
+
+def reader_grant(credentials: Credentials, authorization: str | None,
+                 cookie: str | None) -> Grant | bool | None:
+    """Whoever reads: a bearer token, else the dashboard's session cookie.
     False: wrong credentials; None: none given."""
     token = _bearer(authorization)
     if token is not None:
-        return credentials.identify(token) or False
+        return credentials.grant(token) or False
     if cookie:
-        return credentials.identify_cookie(cookie) or False
+        return credentials.grant_for_cookie(cookie) or False
     return None
 
 
-def require_reader(request: Request) -> str:
+def require_reader_grant(request: Request) -> Grant:
     """Read-only requests: the bearer header, or the dashboard's session cookie."""
-    name = reader_name(get_credentials(request), request.headers.get("authorization"),
-                       request.cookies.get(COOKIE))
-    if not name:
-        raise _refuse(missing=name is None)
-    return name
+    grant = reader_grant(get_credentials(request), request.headers.get("authorization"),
+                         request.cookies.get(COOKIE))
+    if not grant:
+        raise _refuse(missing=grant is None)
+    return grant
 
 
-def check_websocket(websocket: WebSocket) -> int | None:
-    """The close code for a handshake to refuse, or None to accept: a foreign Origin
+def require_reader(request: Request) -> str:
+    return require_reader_grant(request).name
+
+
+def websocket_grant(websocket: WebSocket) -> Grant | None:
+    """Whom a WebSocket handshake is for, or None to refuse it: a foreign Origin
     (cross-site WebSocket hijacking), then the credentials as for readers."""
     origin = websocket.headers.get("origin")
     host = websocket.headers.get("host", "")
     if origin is not None and origin not in (f"http://{host}", f"https://{host}"):
-        return status.WS_1008_POLICY_VIOLATION
-    name = reader_name(websocket.app.state.credentials, websocket.headers.get("authorization"),
-                       websocket.cookies.get(COOKIE))
-    return None if name else status.WS_1008_POLICY_VIOLATION
+        return None
+    grant = reader_grant(websocket.app.state.credentials,
+                         websocket.headers.get("authorization"), websocket.cookies.get(COOKIE))
+    return grant or None
+
+
+def check_websocket(websocket: WebSocket) -> int | None:
+    """The close code for a handshake to refuse, or None to accept."""
+    return None if websocket_grant(websocket) else status.WS_1008_POLICY_VIOLATION
 
 
 SupervisorDep = Annotated[Supervisor, Depends(get_supervisor)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 Reader = Depends(require_reader)
 Writer = Depends(require_writer)
-Actor = Annotated[str, Depends(require_writer)]  # who decided: their credential's name
+Actor = Annotated[str, Depends(require_writer)]  # who asked: their credential's name
+Decider = Annotated[str, Depends(require_decider)]  # who decided: a surgeon's name
 ReaderName = Annotated[str, Depends(require_reader)]
+ReaderGrant = Annotated[Grant, Depends(require_reader_grant)]
+WriterGrant = Annotated[Grant, Depends(writer_grant)]

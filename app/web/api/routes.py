@@ -10,11 +10,11 @@ from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 
 from app.web.api.deps import (
     COOKIE,
-    Actor,
+    Decider,
     Reader,
     SettingsDep,
     SupervisorDep,
-    Writer,
+    WriterGrant,
 )
 from app.web.api.schemas import (
     AbortResult,
@@ -88,12 +88,13 @@ def health(supervisor: SupervisorDep) -> Health:
 
 @router.post("/session", response_model=SessionOpened, tags=["status"],
              responses=answers(*READ))
-def open_session(request: Request, response: Response, who: Actor) -> SessionOpened:
+def open_session(request: Request, response: Response, who: WriterGrant) -> SessionOpened:
     """Trade the bearer token for an HttpOnly, SameSite=Strict session cookie, which the
     dashboard's video feed and live channel (read-only) present instead."""
-    response.set_cookie(COOKIE, request.app.state.credentials.cookie_for(who), httponly=True,
-                        samesite="strict", path="/")
-    return SessionOpened(name=who)
+    credentials = request.app.state.credentials
+    response.set_cookie(COOKIE, credentials.cookie_for(who), httponly=True, samesite="strict",
+                        path="/", max_age=int(credentials.cookie_lifetime_s))
+    return SessionOpened(name=who.name, role=who.role)
 
 
 @router.get("/state", response_model=StateView, dependencies=[Reader], tags=["status"],
@@ -113,9 +114,9 @@ def events(supervisor: SupervisorDep, after: Annotated[int, Query(ge=0, le=2**63
 
 
 @router.post("/trials", status_code=status.HTTP_201_CREATED, response_model=TrialCreated,
-             dependencies=[Writer], tags=["trials"], responses=answers(*WRITE, 503))
-def create_trial(body: TrialCreate, supervisor: SupervisorDep,
-                 settings: SettingsDep) -> TrialCreated:
+             tags=["trials"], responses=answers(*WRITE, 503))
+def create_trial(body: TrialCreate, supervisor: SupervisorDep, settings: SettingsDep,
+                 who: Decider) -> TrialCreated:
     """Start a trial; it replaces the running one."""
     if body.auto_approve and not settings.allow_auto_approve:
         raise HTTPException(status.HTTP_403_FORBIDDEN, "auto_approve is off on this server "
@@ -169,7 +170,7 @@ def get_proposal(proposal_id: str, supervisor: SupervisorDep) -> dict:
 
 @router.post("/proposals/{proposal_id}/approve", response_model=Decided, tags=["proposals"],
              responses=answers(*WRITE, 404, 409, 503))
-def approve(proposal_id: str, supervisor: SupervisorDep, who: Actor) -> Decided:
+def approve(proposal_id: str, supervisor: SupervisorDep, who: Decider) -> Decided:
     """Execute exactly this proposal. Approving the executing one again changes nothing."""
     with _refusals():
         record, changed = supervisor.approve(proposal_id, who)
@@ -178,7 +179,7 @@ def approve(proposal_id: str, supervisor: SupervisorDep, who: Actor) -> Decided:
 
 @router.post("/proposals/{proposal_id}/veto", response_model=Decided, tags=["proposals"],
              responses=answers(*WRITE, 404, 409, 503))
-def veto(proposal_id: str, supervisor: SupervisorDep, who: Actor,
+def veto(proposal_id: str, supervisor: SupervisorDep, who: Decider,
          body: VetoBody | None = None) -> Decided:
     with _refusals():
         record = supervisor.veto(proposal_id, who, body.reason if body else None)
@@ -191,7 +192,7 @@ _ABORT_THREADS = anyio.CapacityLimiter(4)
 
 @router.post("/abort", response_model=AbortResult, tags=["control"],
              responses=answers(*READ, 503))
-async def abort(request: Request, supervisor: SupervisorDep, who: Actor) -> AbortResult:
+async def abort(request: Request, supervisor: SupervisorDep, who: Decider) -> AbortResult:
     """Hold the arm now; a harmless no-op when nothing is executing. `hold_latency_ms` is
     measured from the request's arrival at the server."""
     result = await anyio.to_thread.run_sync(supervisor.abort, who, limiter=_ABORT_THREADS)

@@ -93,6 +93,8 @@ class Health(BaseModel):
 class SessionOpened(BaseModel):
     ok: bool = True
     name: str = Field(description="whose credential this is: decisions are recorded under it")
+    role: str = Field("surgeon", description="surgeon: approves, vetoes and aborts; observer: "
+                      "watches only")
 
 
 class TrialCreated(BaseModel):

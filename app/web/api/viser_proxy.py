@@ -1,10 +1,13 @@
 """The 3D view behind ClearField's own token: viser is reached only through here.
 
-The viser server listens on 127.0.0.1 alone; the dashboard loads it from `/viser/` on the
+The viser server listens on 127.0.0.1 alone and answers only requests that carry the
+proxy's key (app.web.view_gate: a header derived from the server's token, which
+no browser and no other local process has); the dashboard loads it from `/viser/` on the
 app's own origin, so the same session cookie (or bearer token) guards it as every other
 read. HTTP requests are passed through; the WebSocket is relayed both ways, and the
 client's share request (viser's public tunnel) is dropped on the way in, so no client can
-make the server open one.
+make the server open one. The relayed socket is a stream like the live channel: it
+counts against its credential's share and closes when the credential goes.
 """
 
 from __future__ import annotations
@@ -14,9 +17,11 @@ import logging
 
 import httpx
 import msgspec
-from fastapi import APIRouter, Request, Response, WebSocket, status
+from fastapi import APIRouter, Request, Response, WebSocket, WebSocketDisconnect, status
 
-from app.web.api.deps import Reader, check_websocket
+from app.web.api.deps import Reader, websocket_grant
+from app.web.streams import CHECK_S, StreamLimit
+from app.web.view_gate import GATE_HEADER, view_key
 
 __all__ = ["BLOCKED_MESSAGES", "router"]
 
@@ -48,9 +53,11 @@ async def viser_http(request: Request, path: str = "") -> Response:
     port = _port(request)
     if not port:
         return Response("no 3D view on this server", status.HTTP_404_NOT_FOUND)
+    key = view_key(request.app.state.settings.token)
     async with httpx.AsyncClient(timeout=10.0) as client:
         upstream = await client.get(f"http://127.0.0.1:{port}/{path}",
-                                    params=dict(request.query_params))
+                                    params=dict(request.query_params),
+                                    headers={GATE_HEADER: key})
     keep = {k: v for k, v in upstream.headers.items()
             if k.lower() in ("content-type", "cache-control", "etag", "last-modified")}
     return Response(upstream.content, upstream.status_code, headers=keep)
@@ -58,15 +65,32 @@ async def viser_http(request: Request, path: str = "") -> Response:
 
 @router.websocket("/viser")
 async def viser_socket(websocket: WebSocket) -> None:
+    grant = websocket_grant(websocket)
+    port = _port(websocket)
+    if grant is None or not port:
+        await websocket.close(code=status.WS_1008_POLICY_VIOLATION if grant is None
+                              else status.WS_1011_INTERNAL_ERROR)
+        return
+    streams = websocket.app.state.streams
+    try:
+        ticket = streams.open(grant, "3d-view")
+    except StreamLimit:
+        await websocket.close(code=status.WS_1008_POLICY_VIOLATION)
+        return
+    try:
+        await _relay(websocket, grant, port)
+    finally:
+        streams.close(ticket)
+
+
+async def _relay(websocket: WebSocket, grant, port: int) -> None:
     from websockets.asyncio.client import connect
 
-    refusal = check_websocket(websocket)
-    port = _port(websocket)
-    if refusal is not None or not port:
-        await websocket.close(code=refusal or status.WS_1011_INTERNAL_ERROR)
-        return
+    credentials = websocket.app.state.credentials
+    key = view_key(websocket.app.state.settings.token)
     offered = websocket.scope.get("subprotocols") or []
     async with connect(f"ws://127.0.0.1:{port}", subprotocols=offered[:1] or None,
+                       additional_headers={GATE_HEADER: key},
                        max_size=None, compression=None) as upstream:
         await websocket.accept(subprotocol=upstream.subprotocol)
 
@@ -91,13 +115,18 @@ async def viser_socket(websocket: WebSocket) -> None:
                 else:
                     await websocket.send_text(data)
 
-        tasks = [asyncio.create_task(inbound()), asyncio.create_task(outbound())]
+        async def watch() -> None:  # the credential still holds, or the relay ends
+            while credentials.valid(grant):
+                await asyncio.sleep(CHECK_S)
+
+        tasks = [asyncio.create_task(t()) for t in (inbound, outbound, watch)]
         try:
             await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
             for task in tasks:
                 task.cancel()
         try:
-            await websocket.close()
-        except RuntimeError:
+            await websocket.close(code=status.WS_1008_POLICY_VIOLATION
+                                  if not credentials.valid(grant) else 1000)
+        except (RuntimeError, WebSocketDisconnect):
             pass  # already closed by the browser
