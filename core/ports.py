@@ -273,17 +273,30 @@ class SteppingClock(Clock):
 
 
 # -- calibration ----------------------------------------------------------------------------
+# Plausibility bounds of a calibration (`Calibration` refuses what lies outside, saying why):
+# they catch a file written in the wrong unit, which would otherwise be taken as it is.
+MAX_IMAGE_PX = 16384  # an image side, px
+MAX_WORKSPACE_SIDE_M = 1.0  # a side of the workspace box: an abdomen is well under 1 m
+MAX_REACH_M = 3.0  # the camera, and the box's corners, from the arm's base (the RCM)
+BASELINE_RANGE_MM = (1.0, 20.0)  # stereo endoscopes; the da Vinci's is about 4-5.5 mm
+
+
 @dataclass(frozen=True, eq=False)
 class Calibration:
     """What ties the camera to the arm: intrinsics, the camera's pose, the workspace.
 
     Attributes:
         K: (3, 3) intrinsics of the (left) camera, px.
-        width_px, height_px: the image size K belongs to.
-        T_base_camera: (4, 4) camera pose in the arm's base frame, metres; None when no
-            arm is registered (advisory use).
-        workspace_min_m, workspace_max_m: the box commands must stay in, base frame, m.
-        baseline_mm: the stereo baseline, mm (None: mono).
+        width_px, height_px: the image size K belongs to, 1..MAX_IMAGE_PX px.
+        T_base_camera: (4, 4) camera pose in the arm's base frame, metres (the camera
+            within MAX_REACH_M of the base); None when no arm is registered (advisory use).
+        workspace_min_m, workspace_max_m: the box commands must stay in, base frame, m
+            (each side at most MAX_WORKSPACE_SIDE_M, its corners within MAX_REACH_M).
+        baseline_mm: the stereo baseline, mm, within BASELINE_RANGE_MM (None: mono).
+
+    Raises:
+        ValueError: naming the field, its value and why it cannot be right (a length
+            1000 times too large "looks like millimetres").
     """
 
     K: np.ndarray
@@ -295,22 +308,50 @@ class Calibration:
     baseline_mm: float | None = None
 
     def __post_init__(self) -> None:
-        K = np.asarray(self.K, float)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or not K[0, 0] > 0 or not K[1, 1] > 0:
-            raise ValueError(f"K must be a finite (3, 3) intrinsics matrix, got {K.tolist()}")
+        for name in ("width_px", "height_px"):
+            object.__setattr__(self, name, _image_side(name, getattr(self, name)))
+        K = _finite_array("K", self.K, (3, 3))
+        if not K[0, 0] > 0 or not K[1, 1] > 0:
+            raise ValueError(f"K must be a finite (3, 3) intrinsics matrix with positive "
+                             f"focal lengths, got {K.tolist()}")
         object.__setattr__(self, "K", K)
         if self.T_base_camera is not None:
-            T = np.asarray(self.T_base_camera, float)
+            T = _finite_array("T_base_camera_m", self.T_base_camera, (4, 4))
             invert(T)  # checks it is a rigid transform
+            reach = float(np.linalg.norm(T[:3, 3]))
+            if reach > MAX_REACH_M:
+                raise ValueError(f"T_base_camera_m puts the camera {reach:g} m from the arm's "
+                                 f"base, more than {MAX_REACH_M:g} m"
+                                 + _unit_hint(reach / 1000.0 <= MAX_REACH_M, "millimetres"))
             object.__setattr__(self, "T_base_camera", T)
-        low = np.asarray(self.workspace_min_m, float)
-        high = np.asarray(self.workspace_max_m, float)
-        if low.shape != (3,) or high.shape != (3,) or not np.all(low < high):
-            raise ValueError(f"workspace_min_m {low} must lie below workspace_max_m {high}")
+        low = _finite_array("workspace_min_m", self.workspace_min_m, (3,))
+        high = _finite_array("workspace_max_m", self.workspace_max_m, (3,))
+        if not np.all(low < high):
+            raise ValueError(f"workspace_min_m {low.tolist()} must lie below workspace_max_m "
+                             f"{high.tolist()}")
+        side = float((high - low).max())
+        if side > MAX_WORKSPACE_SIDE_M:
+            raise ValueError(f"the workspace box (workspace_min_m..workspace_max_m) "
+                             f"{low.tolist()}..{high.tolist()} has a side of "
+                             f"{side:g} m, more than {MAX_WORKSPACE_SIDE_M:g} m"
+                             + _unit_hint(side / 1000.0 <= MAX_WORKSPACE_SIDE_M, "millimetres"))
+        far = float(np.abs(np.concatenate([low, high])).max())
+        if far > MAX_REACH_M:
+            raise ValueError(f"the workspace box (workspace_min_m..workspace_max_m) "
+                             f"{low.tolist()}..{high.tolist()} reaches "
+                             f"{far:g} m from the arm's base, more than {MAX_REACH_M:g} m"
+                             + _unit_hint(far / 1000.0 <= MAX_REACH_M, "millimetres"))
         object.__setattr__(self, "workspace_min_m", tuple(map(float, low)))
         object.__setattr__(self, "workspace_max_m", tuple(map(float, high)))
-        if self.baseline_mm is not None and not self.baseline_mm > 0:
-            raise ValueError(f"baseline_mm must be > 0, got {self.baseline_mm}")
+        if self.baseline_mm is not None:
+            baseline = float(_finite_array("baseline_mm", self.baseline_mm, ()))
+            lo, hi = BASELINE_RANGE_MM
+            if not lo <= baseline <= hi:
+                raise ValueError(
+                    f"baseline_mm {self.baseline_mm!r} is not a stereo endoscope's baseline "
+                    f"({lo:g}-{hi:g} mm; the da Vinci's is about 4-5.5 mm)"
+                    + _unit_hint(lo <= baseline * 1000.0 <= hi, "metres"))
+            object.__setattr__(self, "baseline_mm", baseline)
 
     @property
     def camera(self) -> CameraModel:
@@ -359,13 +400,12 @@ class Calibration:
         if missing:
             raise ValueError(f"the calibration lacks {sorted(missing)}")
         defaults = cls.__dataclass_fields__
-        return cls(K=np.asarray(data["K"], float), width_px=int(data["width_px"]),
-                   height_px=int(data["height_px"]),
+        return cls(K=data["K"], width_px=data["width_px"], height_px=data["height_px"],
                    T_base_camera=data.get("T_base_camera_m"),
-                   workspace_min_m=tuple(data.get("workspace_min_m",
-                                                  defaults["workspace_min_m"].default)),
-                   workspace_max_m=tuple(data.get("workspace_max_m",
-                                                  defaults["workspace_max_m"].default)),
+                   workspace_min_m=data.get("workspace_min_m",
+                                            defaults["workspace_min_m"].default),
+                   workspace_max_m=data.get("workspace_max_m",
+                                            defaults["workspace_max_m"].default),
                    baseline_mm=data.get("baseline_mm"))
 
     def save(self, path: str | Path) -> None:
@@ -383,11 +423,53 @@ class Calibration:
             data = json.loads(path.read_text())
         except FileNotFoundError:
             raise ValueError(f"{path}: no such calibration file") from None
-        except (OSError, json.JSONDecodeError) as error:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
             raise ValueError(f"{path}: not a readable JSON calibration ({error})") from None
+        except RecursionError:
+            raise ValueError(f"{path}: not a calibration (JSON nested too deeply)") from None
         if not isinstance(data, dict):
             raise ValueError(f"{path}: a calibration is a JSON object")
         try:
             return cls.from_dict(data)
-        except (TypeError, ValueError) as error:
+        except (TypeError, ValueError, ArithmeticError) as error:
             raise ValueError(f"{path}: {error}") from None
+
+
+def _image_side(name: str, value) -> int:
+    """An image side in px: a positive integer up to MAX_IMAGE_PX (640.0 counts as 640)."""
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        side = int(value)
+    elif isinstance(value, (float, np.floating)) and math.isfinite(value) \
+            and float(value).is_integer():
+        side = int(value)
+    else:
+        raise ValueError(f"{name} must be a whole number of pixels, got {value!r}")
+    if not 1 <= side <= MAX_IMAGE_PX:
+        raise ValueError(f"{name} {value!r} is not an image size: it must be 1..{MAX_IMAGE_PX} px")
+    return side
+
+
+def _finite_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    """value as a float64 array of this shape, every number finite."""
+    try:
+        if isinstance(value, (bool, str)):
+            raise TypeError
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        what = "a number" if shape == () else "numbers"
+        raise ValueError(f"{name} must be {what}, got {value!r}") from None
+    if array.shape != shape:
+        what = "a number" if shape == () else f"a {shape} array of numbers"
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    if not np.all(np.isfinite(array)):
+        what = "a finite number" if shape == () else "finite numbers"
+        raise ValueError(f"{name} must be {what}, got {array.tolist()}")
+    return array
+
+
+def _unit_hint(fits: bool, unit: str) -> str:
+    """': it looks like <unit>' when the value, read in that unit, would be plausible."""
+    if not fits:
+        return ""
+    meant = "millimetres" if unit == "metres" else "metres"
+    return f": it looks like {unit} (the name says {meant})"

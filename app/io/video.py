@@ -6,12 +6,18 @@ a bad input fails with one clear sentence (`InputError`) instead of a traceback.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+# FFmpeg's own messages ("moov atom not found") off, but for fatal ones: an unreadable file
+# is an InputError of one sentence. OpenCV reads this when it first opens a video, so it
+# must be set before; an OPENCV_FFMPEG_LOGLEVEL of the user's own wins.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "8")
 
 __all__ = ["IMAGE_SUFFIXES", "InputError", "VideoSource", "VideoWriter"]
 
@@ -35,6 +41,10 @@ class VideoSource:
         self.path = Path(self.path)
         if not self.path.exists():
             raise InputError(f"{self.path}: no such file or folder")
+        if not (self.path.is_dir() or self.path.is_file()):
+            raise InputError(f"{self.path}: not a video file or a folder of images")
+        if self.path.is_file() and self.path.stat().st_size == 0:
+            raise InputError(f"{self.path}: an empty file, not a video")
         if self.path.is_dir():
             self._images = sorted(p for p in self.path.iterdir()
                                   if p.suffix.lower() in IMAGE_SUFFIXES)

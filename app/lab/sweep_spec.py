@@ -17,14 +17,19 @@ import dataclasses
 import hashlib
 import itertools
 import json
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["KINDS", "SpecError", "SweepSpec", "Task", "load_spec", "parse_spec"]
+__all__ = ["KINDS", "MAX_TASKS", "SpecError", "SweepSpec", "Task", "load_spec", "parse_spec"]
 
 KINDS = ("suction", "detect")
+# The most tasks (points x seeds) a spec may hold: every task's configuration is built
+# before anything runs, so a bigger grid is refused before a single point is built (1.6e9
+# points once filled the memory). 10,000 suction trials are about 60 CPU-hours.
+MAX_TASKS = 10_000
 DETECT_FIELDS = ("scene", "flow", "frames", "preset")
 
 
@@ -69,6 +74,14 @@ class SweepSpec:
                 point.update(zip(self.zipped, values[-1], strict=True))
             out.append(point)
         return out
+
+    @property
+    def size(self) -> int:
+        """How many points `points()` gives, counted without building them."""
+        axes = [len(values) for values in self.grid.values()]
+        if self.zipped:
+            axes.append(min(len(values) for values in self.zipped.values()))
+        return math.prod(axes)
 
     @property
     def swept(self) -> dict[str, tuple]:
@@ -126,6 +139,11 @@ def parse_spec(data: dict) -> SweepSpec:
         raise SpecError(f"{sorted(both)} are given twice (swept, zipped or fixed)")
     spec = SweepSpec(kind, tuple(seeds), {k: tuple(v) for k, v in grid.items()}, dict(fixed),
                      {k: tuple(v) for k, v in zipped.items()})
+    if spec.size * len(seeds) > MAX_TASKS:
+        raise SpecError(f"the grid has {spec.size:,} points x {len(seeds)} "
+                        f"seed{'s' if len(seeds) > 1 else ''} = "
+                        f"{spec.size * len(seeds):,} tasks, more than the {MAX_TASKS:,} a "
+                        "sweep may hold: sweep fewer values, or split it into several specs")
     for point in spec.points():
         build(kind, point, seeds[0])
     return spec

@@ -102,13 +102,19 @@ class SourceSpec:
         return self.source == "ros"
 
     def check(self) -> None:
-        """Raises InputError naming what cannot be used."""
+        """Raises InputError naming what cannot be used (without opening the sources:
+        `probe` does)."""
         if self.arm not in ARMS:
             raise InputError(f"--arm must be one of {', '.join(ARMS)}, got {self.arm!r}")
         if self.simulated:
             if self.arm != "sim":
                 raise InputError("the simulated field comes with its simulated arm: use "
                                  "--arm sim with --source sim")
+            if self.calibration is not None:
+                raise InputError(f"--calibration {self.calibration}: the simulated cavity "
+                                 "has its own exact calibration, so a file is not used with "
+                                 "--source sim; leave it out (clearfield bench suction "
+                                 "--calibration-error runs trials with a wrong one)")
             return
         if self.arm == "sim":
             raise InputError(f"--source {self.source} has no simulated arm to drive: use "
@@ -132,11 +138,39 @@ class SourceSpec:
         for name in (() if self.ros else (self.source, self.right)):
             if name is not None and not name.isdigit() and not Path(name).exists():
                 raise InputError(f"{name}: no such video file or folder")
+        if self.right is not None and not self.ros \
+                and self.right.isdigit() != self.source.isdigit():
+            raise InputError(f"--right {self.right}: the two eyes are two cameras or two "
+                             f"videos, and --source is {self.source}")
         if self.calibration is not None:
-            try:
-                Calibration.load(self.calibration)
-            except ValueError as error:
-                raise InputError(str(error)) from None
+            _load_calibration(self.calibration)
+
+    def probe(self) -> Calibration | None:
+        """Open the video or camera (and the right eye), read a first frame and fit the
+        calibration to its size, as the session will: what cannot be used fails here, in
+        one line, before anything starts. The sources are closed again.
+
+        Returns:
+            The calibration the session will use (None: the simulator's own, or on ROS
+            where the frames' size comes with the topics).
+
+        Raises:
+            InputError: naming the option, the input and what is wrong with it.
+        """
+        if self.simulated or self.ros:
+            return None
+        from app.io.probe import probe
+
+        height, width = probe(self.source, "--source")
+        if self.right is not None:
+            right = probe(self.right, "--right")
+            if right != (height, width):
+                raise InputError(f"--right {self.right}: the right eye is {right[1]}x{right[0]}"
+                                 f", the left (--source {self.source}) {width}x{height}")
+        try:
+            return _calibration(self.calibration, width, height)
+        except ValueError as error:
+            raise InputError(f"--calibration {error}") from None
 
 
 class SimSession:
@@ -283,6 +317,14 @@ class VideoSession:
 
     def close(self) -> None:
         self.frames.close()
+
+
+def _load_calibration(path: str) -> Calibration:
+    """The calibration file, read and checked; InputError "--calibration FILE: why"."""
+    try:
+        return Calibration.load(path)
+    except ValueError as error:
+        raise InputError(f"--calibration {error}") from None
 
 
 def _calibration(path: str | None, width: int, height: int) -> Calibration:

@@ -151,3 +151,37 @@ def test_the_detection_benchmark_on_workers_gives_what_it_gives_in_process():
     here = run_detection_benchmark(["dis"], **kwargs)
     there = run_detection_benchmark(["dis"], workers=2, **kwargs)
     assert here["rows"] == there["rows"] and here["per_frame"] == there["per_frame"]
+
+
+def test_a_grid_beyond_the_limit_is_refused_before_a_point_is_built(monkeypatch):
+    import app.lab.sweep_spec as sweep_spec
+
+    built = []
+    monkeypatch.setattr(sweep_spec, "build", lambda kind, point, seed: built.append(point))
+    grid = {"pipeline.hmm.gamma_o": [i / 1e3 for i in range(100)],
+            "pipeline.work_width": list(range(100, 150))}
+    with pytest.raises(SpecError, match=r"the grid has 5,000 points x 3 seeds = 15,000 tasks, "
+                       r"more than the 10,000 a sweep may hold"):
+        parse_spec({"kind": "detect", "seeds": [0, 1, 2], "grid": grid})
+    assert built == []
+    parse_spec({"kind": "detect", "seeds": [0, 1], "grid": grid})  # 10,000: the limit itself
+    assert len(built) == 5000
+
+
+def test_sweep_refuses_a_grid_of_a_billion_points_in_one_line(tmp_path, capsys, monkeypatch):
+    from app.lab.sweep_spec import SweepSpec
+
+    def points(self):
+        raise AssertionError("the grid's points were built")
+
+    monkeypatch.setattr(SweepSpec, "points", points)
+    values = ", ".join(str(i) for i in range(200))
+    spec = tmp_path / "huge.toml"
+    spec.write_text('kind = "detect"\n[grid]\n' + "".join(
+        f'"pipeline.{name}" = [{values}]\n'
+        for name in ("hmm.gamma_o", "work_width", "flow_scale", "hmm.p_stay")))
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"clearfield: error: {spec}: the grid has "
+                                                   "1,600,000,000 points x 1 seed"), lines
+    assert not (tmp_path / "out").exists()

@@ -104,3 +104,60 @@ def test_clocks():
         clock.advance(0.0)
     wall = WallClock()
     assert wall.realtime and 0.0 <= wall.now_s() < 1.0
+
+
+GOOD = {"K": [[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]], "width_px": 64,
+        "height_px": 48}
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"width_px": 0}, "width_px 0 is not an image size: it must be 1..16384 px"),
+    ({"height_px": -48}, "height_px -48 is not an image size"),
+    ({"width_px": 20000}, "width_px 20000 is not an image size"),
+    ({"width_px": 64.5}, "width_px must be a whole number of pixels, got 64.5"),
+    ({"width_px": float("inf")}, "width_px must be a whole number of pixels, got inf"),
+    ({"K": [[float("nan")] * 3] * 3}, "K must be finite numbers"),
+    ({"workspace_min_m": [float("-inf"), -0.07, -0.19]}, "workspace_min_m must be finite"),
+    ({"workspace_min_m": 5}, r"workspace_min_m must be a \(3,\) array of numbers, got 5"),
+    ({"workspace_min_m": [-70, -70, -190], "workspace_max_m": [70, 70, -60]},
+     r"workspace box \(workspace_min_m..workspace_max_m\) \[-70.0, -70.0, -190.0\]..\[70.0, "
+     r"70.0, -60.0\] has a side of 140 m, more than 1 m: it looks like millimetres"),
+    ({"workspace_min_m": [4.0, 0.0, 0.0], "workspace_max_m": [4.1, 0.1, 0.1]},
+     "reaches 4.1 m from the arm's base, more than 3 m"),
+    ({"T_base_camera_m": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 150], [0, 0, 0, 1]]},
+     "T_base_camera_m puts the camera 150 m from the arm's base, more than 3 m: it looks "
+     "like millimetres"),
+    ({"T_base_camera_m": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, float("nan")], [0, 0, 0, 1]]},
+     "T_base_camera_m must be finite numbers"),
+    ({"baseline_mm": 0.005}, r"baseline_mm 0.005 is not a stereo endoscope's baseline "
+     r"\(1-20 mm; the da Vinci's is about 4-5.5 mm\): it looks like metres"),
+    ({"baseline_mm": 50.0}, r"baseline_mm 50.0 is not a stereo endoscope's baseline \(1-20"),
+    ({"baseline_mm": float("inf")}, "baseline_mm must be a finite number"),
+    ({"baseline_mm": "5"}, "baseline_mm must be a number, got '5'"),
+])
+def test_implausible_calibrations_are_refused_naming_field_value_and_reason(fields, message):
+    with pytest.raises(ValueError, match=message):
+        Calibration.from_dict({**GOOD, **fields})
+
+
+def test_plausible_calibrations_pass_and_sizes_become_integers():
+    cal = Calibration.from_dict({**GOOD, "width_px": 64.0, "baseline_mm": 4.5,
+                                 "workspace_min_m": [-0.5, -0.5, -0.9],
+                                 "workspace_max_m": [0.5, 0.5, 0.1]})
+    assert cal.width_px == 64 and isinstance(cal.width_px, int) and cal.baseline_mm == 4.5
+    assert calibration().scaled(640, 480).baseline_mm == 5.0
+
+
+@pytest.mark.parametrize("text, message", [
+    ('{"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "width_px": 1e400, "height_px": 3}',
+     "width_px must be a whole number of pixels, got inf"),
+    ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
+    ('{"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "width_px": 4, "height_px": 3, '
+     '"workspace_max_m": [0.07, Infinity, -0.06]}', "workspace_max_m must be finite"),
+])
+def test_calibration_files_that_break_the_parser_say_what_is_wrong(tmp_path, text, message):
+    path = tmp_path / "cal.json"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message) as error:
+        Calibration.load(path)
+    assert str(error.value).startswith(f"{path}: ")
