@@ -6,6 +6,7 @@ where rclpy exists. `core` never imports it.
 - `msgs`: crtk_msgs, generated with genpy from the two .msg files in `msg/`;
 - `crtk`: ClearField's own CRTK client of one arm (`CrtkArm`, the loop's arm port);
 - `devices`: the stereo endoscope on image topics, the suction valve on a Bool topic;
+- `guard`: who may publish as the arm and the camera (pure Python, for ROS 2 too);
 - `sim_node`: `clearfield sim ros`, the simulated cavity served as the hardware would be;
 - `check`: `clearfield robot check`, the self-test before a session.
 """

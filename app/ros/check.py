@@ -4,7 +4,9 @@ It connects to the arm, enables it, homes it only if it is not homed, reads the 
 its rate, streams servo_cp out by `--move-mm` along the shaft towards the remote centre of
 motion (away from the tissue, at 0.5 mm a 10 ms tick) and back, and reports latencies and
 tracking error. It leaves the arm where it found it (the position; an arm it had to enable
-is left enabled) and refuses to move an arm that is not answering. Exit 0 only if all went
+is left enabled) and refuses to move an arm that is not answering, or whose topics another
+node publishes on too (a second publisher, a message from another node than the first, a
+pose that jumps further than the arm can move: `app.ros.guard`). Exit 0 only if all went
 well; `--json` ends with one JSON line that has `ok`.
 """
 
@@ -29,7 +31,7 @@ def _pct(values, q) -> float | None:
 
 def robot_check(arm, ral, move_mm: float = 5.0, say=print) -> dict:
     """Run the check on a `CrtkArm`; the report (with `ok` and, when not, `problem`)."""
-    from app.ros.crtk import CrtkError
+    from app.ros.crtk import CrtkError, CrtkUntrusted
 
     report: dict = {"ok": False, "arm": arm.namespace, "move_mm": move_mm}
     try:
@@ -49,6 +51,10 @@ def robot_check(arm, ral, move_mm: float = 5.0, say=print) -> dict:
             say("homed")
         # The pose's rate and age over one second.
         rate, ages = _measured_rate(arm, ral, 1.0)
+        arm.require_trusted()  # before the rate: a second publisher is the first thing to say
+        report["publishers"] = arm.guard.callers
+        say(f"published by {', '.join(sorted(set(report['publishers'].values())))} alone "
+            f"({len(report['publishers'])} topics; check it is the rig's own node)")
         report["measured_cp_rate_hz"] = rate
         report["measured_cp_age_ms_p50"] = 1000 * _pct(ages, 50)
         report["measured_cp_age_ms_p99"] = 1000 * _pct(ages, 99)
@@ -98,10 +104,14 @@ def robot_check(arm, ral, move_mm: float = 5.0, say=print) -> dict:
             raise CrtkError(f"the arm is {report['state_after']} after the test")
         if back_mm > 1000 * ARRIVED_M:
             raise CrtkError(f"the arm came back {back_mm:.2f} mm from where it was")
+        arm.require_trusted()
         report["ok"] = True
         say("robot check: all well")
     except (CrtkError, TimeoutError, ValueError) as error:
         report["problem"] = str(error)
+        if isinstance(error, CrtkUntrusted):
+            report["untrusted"] = {"cause": error.fault.cause.name, "topic": error.fault.topic,
+                                   "callers": list(error.fault.callers)}
         say(f"robot check FAILED: {error}")
         try:
             arm.hold()

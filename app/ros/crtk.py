@@ -9,7 +9,11 @@ It behaves as the dVRK community's client expects of itself (../shared/CRTK.md):
   when the arm is homed already); a `move_cp` is done after one `is_busy = true` newer
   than the goal, then `is_busy = false` newer still;
 - `servo_cp` streams a pose (the position asked for, the orientation last measured: the
-  tool's orientation follows from its position on a straight tool); `hold` is CRTK's.
+  tool's orientation follows from its position on a straight tool); `hold` is CRTK's;
+- every topic it reads passes `app.ros.guard.PublisherGuard`: a second publisher, a message
+  from another node than the first, or a `measured_cp` that jumps further than the arm can
+  move faults it for good; from then on nothing more is kept and every read raises
+  `CrtkUntrusted`, so the loop holds on the last pose a trusted node gave.
 
 Reads return `(value, t_s)` with `t_s` on the loop's clock: the message's age (ROS time
 now less its stamp) taken from the clock's now, so staleness means the same to the loop.
@@ -23,9 +27,11 @@ from collections.abc import Callable
 
 import numpy as np
 
+from app.ros.guard import GuardFault, MotionBound, PublisherGuard
 from core.arm import Arm, ArmState, OperatingState
 
-__all__ = ["CrtkArm", "CrtkError", "CrtkTimeout", "pose_to_matrix", "matrix_to_pose"]
+__all__ = ["CrtkArm", "CrtkError", "CrtkTimeout", "CrtkUntrusted", "pose_to_matrix",
+           "matrix_to_pose"]
 
 
 class CrtkError(RuntimeError):
@@ -34,6 +40,14 @@ class CrtkError(RuntimeError):
 
 class CrtkTimeout(CrtkError, TimeoutError):
     """A topic is silent, or a state did not come in time."""
+
+
+class CrtkUntrusted(CrtkError):
+    """Another node publishes as the arm (its `fault` says how): nothing it says is kept."""
+
+    def __init__(self, fault) -> None:
+        super().__init__(str(fault))
+        self.fault = fault
 
 
 def pose_to_matrix(pose) -> np.ndarray:
@@ -97,10 +111,12 @@ class CrtkArm(Arm):
         namespace: the arm's name, e.g. "PSM1".
         clock_now_s: the loop's clock (reads are stamped on it); default: ROS time.
         stale_s: a getter's limit on its topic's age.
+        bound: how fast the tip can move (the guard's limit on `measured_cp`).
     """
 
     def __init__(self, ral, namespace: str = "PSM1",
-                 clock_now_s: Callable[[], float] | None = None, stale_s: float = 1.0) -> None:
+                 clock_now_s: Callable[[], float] | None = None, stale_s: float = 1.0,
+                 bound: MotionBound | None = None) -> None:
         from geometry_msgs.msg import PoseStamped
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Empty
@@ -117,20 +133,35 @@ class CrtkArm(Arm):
         self._topics = {name: _Latest() for name in ("measured_cp", "setpoint_cp",
                                                       "measured_js")}
         ns = f"/{self.namespace}"
+        self.guard = PublisherGuard(ns, bound)
+        self._subscribers: dict[str, object] = {}  # topic -> its subscriber, for the count
         self._state_command = ral.publisher(f"{ns}/state_command", msgs.StringStamped)
         self._servo_cp = ral.publisher(f"{ns}/servo_cp", PoseStamped, queue_size=1)
         self._move_cp = ral.publisher(f"{ns}/move_cp", PoseStamped, queue_size=1)
         self._hold = ral.publisher(f"{ns}/hold", Empty, queue_size=1)
-        ral.subscriber(f"{ns}/operating_state", msgs.OperatingState, self._on_state)
+        self._goal_stamp_s: float | None = None
+        self._subscribers[f"{ns}/operating_state"] = ral.subscriber(
+            f"{ns}/operating_state", msgs.OperatingState, self._on_state)
         for name, kind in (("measured_cp", PoseStamped), ("setpoint_cp", PoseStamped),
                            ("measured_js", JointState)):
-            ral.subscriber(f"{ns}/{name}", kind, self._keeper(name))
-        self._goal_stamp_s: float | None = None
+            self._subscribers[f"{ns}/{name}"] = ral.subscriber(f"{ns}/{name}", kind,
+                                                               self._keeper(name))
 
     # -- subscriptions ----------------------------------------------------------------------
+    def _admit(self, topic: str, message, position_m=None, stamp_s=None) -> bool:
+        """The guard's word on a message (under self._cv); a refusal wakes the waiters."""
+        subscriber = self._subscribers.get(topic)
+        publishers = None if subscriber is None else self.ral.publishers(subscriber)
+        if self.guard.admit(topic, self.ral.sender(message), publishers, position_m, stamp_s):
+            return True
+        self._cv.notify_all()
+        return False
+
     def _on_state(self, message) -> None:
         stamp = message.header.stamp.to_sec()
         with self._cv:
+            if not self._admit(f"/{self.namespace}/operating_state", message):
+                return
             if self._state.stamp_s is not None and stamp <= self._state.stamp_s:
                 return  # not newer than the last kept: dropped, as the dVRK client does
             if stamp == 0.0:
@@ -142,18 +173,45 @@ class CrtkArm(Arm):
             self._cv.notify_all()
 
     def _keeper(self, name: str):
-        latest = self._topics[name]
+        latest, topic = self._topics[name], f"/{self.namespace}/{name}"
+        moves = name == "measured_cp"  # the tip's own pose: bound by how fast the arm moves
 
         def keep(message) -> None:
+            stamp = message.header.stamp.to_sec()
+            position = None
+            if moves:
+                p = message.pose.position
+                position = (p.x, p.y, p.z)
             with self._cv:
-                latest.message, latest.stamp_s = message, message.header.stamp.to_sec()
+                if self._admit(topic, message, position, stamp):
+                    latest.message, latest.stamp_s = message, stamp
         return keep
+
+    # -- trust ------------------------------------------------------------------------------
+    @property
+    def fault(self) -> GuardFault | None:
+        """Why the arm's topics are not trusted (the first reason), or None."""
+        return self.guard.fault
+
+    def check_publishers(self) -> GuardFault | None:
+        """Count each topic's publishers now (one that connected and says nothing is caught
+        here, between messages); the guard's fault, if any."""
+        for topic, subscriber in self._subscribers.items():
+            self.guard.check_publishers(topic, self.ral.publishers(subscriber))
+        return self.guard.fault
+
+    def require_trusted(self) -> None:
+        """Raise CrtkUntrusted if another node publishes, or has published, as the arm."""
+        fault = self.check_publishers()
+        if fault is not None:
+            raise CrtkUntrusted(fault)
 
     # -- waiting ----------------------------------------------------------------------------
     def wait_connected(self, timeout_s: float = 5.0) -> None:
         """Until the arm publishes its state and pose and listens to our commands."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
+            self.require_trusted()
             with self._cv:
                 ready = self._state.message is not None and all(
                     t.message is not None for t in self._topics.values())
@@ -168,6 +226,8 @@ class CrtkArm(Arm):
         deadline = time.monotonic() + timeout_s
         with self._cv:
             while self._state.message is None or not test(self._state.message):
+                if self.guard.fault is not None:
+                    raise CrtkUntrusted(self.guard.fault)
                 left = deadline - time.monotonic()
                 if left <= 0:
                     state = self._state.message.state if self._state.message else "nothing"
@@ -183,6 +243,7 @@ class CrtkArm(Arm):
 
     # -- the arm port ---------------------------------------------------------------------
     def operating_state(self) -> ArmState:
+        self.require_trusted()
         with self._cv:
             message, stamp = self._state.message, self._state.stamp_s
         if message is None:
@@ -215,6 +276,7 @@ class CrtkArm(Arm):
                        and m.header.stamp.to_sec() > sent, timeout_s, "homed and idle")
 
     def _read(self, name: str) -> tuple[object, float]:
+        self.require_trusted()
         latest = self._topics[name]
         with self._cv:
             message, stamp = latest.message, latest.stamp_s

@@ -3,8 +3,10 @@
 `RosStereoCamera` reads `sensor_msgs/Image` (`bgr8`, `rgb8` or `mono8`, without cv_bridge)
 on `/<camera>/left/image_raw` and `/<camera>/right/image_raw`, pairs them by stamp, and
 hands the loop the newest pair as a `Frame` stamped on the loop's clock (its age kept).
-`camera_info` gives the intrinsics and the baseline (`calibration_from_info`). `RosValve`
-publishes the valve command on a `std_msgs/Bool` topic.
+`camera_info` gives the intrinsics and the baseline (`calibration_from_info`). Its four
+topics pass `app.ros.guard.PublisherGuard`: after a second publisher or a message from
+another node than the first, nothing more is kept and `read` gives no frame (`fault` says
+why). `RosValve` publishes the valve command on a `std_msgs/Bool` topic.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from app.ros.guard import GuardFault, PublisherGuard
 from core.ports import Frame, FrameSource, SuctionValve, ValveError
 
 __all__ = ["RosStereoCamera", "RosValve", "image_to_bgr", "info_to_intrinsics"]
@@ -72,26 +75,50 @@ class RosStereoCamera(FrameSource):
         self.received = 0
         self.stereo = stereo
         ns = f"/{self.namespace}"
-        ral.subscriber(f"{ns}/left/image_raw", Image, self._keeper(self._left), queue_size=2)
-        ral.subscriber(f"{ns}/left/camera_info", CameraInfo, self._info_keeper("left"))
-        if stereo:
-            ral.subscriber(f"{ns}/right/image_raw", Image, self._keeper(self._right),
-                           queue_size=2)
-            ral.subscriber(f"{ns}/right/camera_info", CameraInfo, self._info_keeper("right"))
+        self.guard = PublisherGuard(ns)
+        self._subscribers: dict[str, object] = {}  # topic -> its subscriber, for the count
+        for side in ("left", "right") if stereo else ("left",):
+            image = f"{ns}/{side}/image_raw"
+            kept = self._left if side == "left" else self._right
+            self._subscribers[image] = ral.subscriber(image, Image, self._keeper(image, kept),
+                                                      queue_size=2)
+            info = f"{ns}/{side}/camera_info"
+            self._subscribers[info] = ral.subscriber(info, CameraInfo,
+                                                     self._info_keeper(info, side))
 
-    def _keeper(self, kept: list):
+    def _admit(self, topic: str, message) -> bool:
+        subscriber = self._subscribers.get(topic)
+        publishers = None if subscriber is None else self.ral.publishers(subscriber)
+        return self.guard.admit(topic, self.ral.sender(message), publishers)
+
+    def _keeper(self, topic: str, kept: list):
         def keep(message) -> None:
             with self._lock:
+                if not self._admit(topic, message):
+                    return
                 kept.append((message.header.stamp.to_sec(), message))
                 del kept[:-4]
                 if kept is self._left:
                     self.received += 1
         return keep
 
-    def _info_keeper(self, side: str):
+    def _info_keeper(self, topic: str, side: str):
         def keep(message) -> None:
-            self._info[side] = message
+            with self._lock:
+                if self._admit(topic, message):
+                    self._info[side] = message
         return keep
+
+    @property
+    def fault(self) -> GuardFault | None:
+        """Why the camera's topics are not trusted (the first reason), or None."""
+        return self.guard.fault
+
+    def check_publishers(self) -> GuardFault | None:
+        """Count each topic's publishers now; the guard's fault, if any."""
+        for topic, subscriber in self._subscribers.items():
+            self.guard.check_publishers(topic, self.ral.publishers(subscriber))
+        return self.guard.fault
 
     def info(self, side: str = "left"):
         """The newest camera_info of one eye, or None."""
@@ -99,7 +126,7 @@ class RosStereoCamera(FrameSource):
 
     def read(self) -> Frame | None:
         with self._lock:
-            if not self._left:
+            if not self._left or self.guard.fault is not None:
                 return None
             stamp, left = self._left[-1]
             if self._last_stamp is not None and stamp <= self._last_stamp:

@@ -1,7 +1,8 @@
 """The ROS abstraction layer: the few things ClearField asks of a middleware.
 
 `Ral` is ROS 1 (rospy). It is the only class here that touches rospy's node: a ROS 2 one
-would give the same five calls (publisher, subscriber, now, rate, shutdown) over rclpy.
+would give the same calls (publisher, subscriber, now, rate, shutdown, and for
+`app.ros.guard`: a message's sender and a subscription's count of publishers) over rclpy.
 ROS 1 comes from Debian's packages (`make ros`); they are for Debian's Python 3.11, and
 `ensure_ros()` puts their folder at the end of this interpreter's path, after the venv's
 own packages, so the venv finds them with nothing for the user to set.
@@ -80,6 +81,32 @@ class Ral:
         subscriber = self._rospy.Subscriber(topic, msg_type, callback, queue_size=queue_size)
         self._subscribers.append(subscriber)
         return subscriber
+
+    @staticmethod
+    def sender(message) -> str | None:
+        """The node that published a received message (its caller id), or None where the
+        message came by no connection (one built here, a test's fake)."""
+        header = getattr(message, "_connection_header", None)
+        return header.get("callerid") if header else None
+
+    @staticmethod
+    def publishers(subscriber) -> list:
+        """The publishers a subscriber is connected to now, as `app.ros.guard.Publisher`s
+        (the node's name once its connection header has come, and its XML-RPC URI). Live
+        connections: a node that died drops out at once, though the master may list it
+        still (rospy keeps them on the subscriber's shared implementation)."""
+        from app.ros.guard import Publisher
+
+        impl = getattr(subscriber, "impl", None)
+        if impl is None:
+            return [Publisher(None)] * subscriber.get_num_connections()
+        connections = list(impl.connections or ())  # replaced, never changed in place
+        publishers = []
+        for connection in connections:
+            name = getattr(connection, "callerid_pub", None)
+            publishers.append(Publisher(name if name and name != "unknown" else None,
+                                        getattr(connection, "endpoint_id", None)))
+        return publishers
 
     def now(self):
         """The current time as a ROS stamp."""

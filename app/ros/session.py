@@ -5,6 +5,10 @@ The arm must be ENABLED and homed before a session starts (`clearfield robot che
 both): the app never powers or homes a real arm by itself, since homing moves it. Every
 10 ms the loop steps on the wall clock; the supervisor paces the steps (`time_s` is the
 schedule, ticks x 10 ms), so while an execution runs servo_cp goes out at 100 Hz.
+
+A trial fails, at any phase, when the arm stops publishing (`ArmLost`) or when another node
+publishes as the arm or the camera (`SourceUntrusted`: `app.ros.guard`); the loop holds the
+arm first, in its own tick when it is executing.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from core import PipelineConfig
 from core.autonomy import AutonomyLoop, LoopConfig, Phase, wait
 from core.ports import Calibration, StereoDepth, WallClock
 
-__all__ = ["ArmLost", "RosSession"]
+__all__ = ["ArmLost", "RosSession", "SourceUntrusted"]
 
 TICK_S = 0.01
 FIRST_FRAME_TIMEOUT_S = 10.0
@@ -29,6 +33,15 @@ ARM_LOST_S = 0.5  # no measured_cp for this long, at any phase: the arm is gone
 
 class ArmLost(RuntimeError):
     """The arm stopped publishing; the trial cannot go on."""
+
+
+class SourceUntrusted(RuntimeError):
+    """Another node publishes as the arm or the camera (`fault`: app.ros.guard.GuardFault);
+    the trial cannot go on."""
+
+    def __init__(self, fault) -> None:
+        super().__init__(str(fault))
+        self.fault = fault
 
 
 class RosSession:
@@ -108,6 +121,8 @@ class RosSession:
     def _first_frame(self):
         deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S
         while time.monotonic() < deadline:
+            if self.camera.check_publishers() is not None:
+                raise SourceUntrusted(self.camera.fault)
             frame = self.camera.read()
             if frame is not None:
                 self.camera.rewind()  # the loop reads it again, as its first
@@ -134,7 +149,13 @@ class RosSession:
 
     def tick(self) -> None:
         self.ticks += 1
-        self.loop.step()
+        before = self._untrusted()  # noted first: an executing loop reads it in this step,
+        self.loop.step()  # holds the arm and records the fault with its reason
+        fault = self._untrusted()
+        if fault is not None and (before is not None or self.loop.phase is not Phase.EXECUTING):
+            # As ArmLost: the supervisor ends the trial as failed with this reason. (A fault
+            # that came during an execution's step waits for the next, which holds first.)
+            raise SourceUntrusted(fault)
         if self.crtk is not None:
             stamp = self.crtk.newest_stamp_s("measured_cp")
             age_s = self.ral.now_s() - stamp if stamp is not None else float("inf")
@@ -145,6 +166,14 @@ class RosSession:
                 # the arm and closes the valve first); the app stays up.
                 raise ArmLost(f"/{self.spec.arm_namespace} went silent: no measured_cp for "
                               f"{age_s:.2f} s (the arm's node died, or its link)")
+
+    def _untrusted(self):
+        """The arm's or the camera's guard fault (their publishers polled now), or None."""
+        for device in (self.crtk, self.camera):
+            fault = device.check_publishers() if device is not None else None
+            if fault is not None:
+                return fault
+        return None
 
     def image(self) -> tuple[np.ndarray, float] | None:
         frame = self.loop.last_frame

@@ -67,6 +67,9 @@ class Heartbeats:
     def __init__(self, valid: Callable[[Grant], bool] = lambda grant: True) -> None:
         self.valid = valid
         self._beats: set[Heartbeat] = set()
+        # When a surgeon's dashboard that has since gone last answered: the limit counts
+        # from that answer, not from the moment the channel closed.
+        self._gone_answered_s = float("-inf")
         self._lock = threading.Lock()
 
     def connect(self, grant: Grant) -> Heartbeat:
@@ -76,18 +79,25 @@ class Heartbeats:
         return beat
 
     def disconnect(self, beat: Heartbeat) -> None:
+        now = time.monotonic()
         with self._lock:
             self._beats.discard(beat)
+            if self._counts(beat):
+                self._gone_answered_s = max(self._gone_answered_s, now - beat.age_s(now))
+
+    def _counts(self, beat: Heartbeat) -> bool:
+        return beat.grant.may_decide and self.valid(beat.grant)
 
     def age_s(self) -> float:
         """How long no dashboard that counts has answered: the freshest of those whose
         credential is active and may decide (an observer's does not), which say "alive"
-        and acknowledge their frames; infinite when there is none."""
+        and acknowledge their frames; with none connected, since the last answer of one
+        that has gone (infinite when none ever answered)."""
         now = time.monotonic()
         with self._lock:
-            beats = list(self._beats)
-        ages = [b.age_s(now) for b in beats if b.grant.may_decide and self.valid(b.grant)]
-        return min(ages, default=float("inf"))
+            beats, gone_s = list(self._beats), self._gone_answered_s
+        ages = [b.age_s(now) for b in beats if self._counts(b)]
+        return min(ages, default=now - gone_s)
 
     def describe(self) -> str:
         """Who is connected, for the log when the dead-man holds."""

@@ -177,8 +177,17 @@ def test_heartbeats_count_only_answering_surgeons_with_valid_credentials():
     assert beats.age_s() < 0.05
     revoked.add("sam")
     assert beats.age_s() == float("inf")
-    beats.disconnect(deaf)
+    beats.disconnect(deaf)  # revoked: its last answer counts for nothing after it has gone
+    assert beats.age_s() == float("inf")
     assert "olga (observer)" in beats.describe()
+    # A surgeon's dashboard that goes: the limit counts from its last answer, not at once
+    # (a reloaded page is back within the second).
+    back = beats.connect(Grant("tom", "t1"))
+    back.alive()
+    beats.disconnect(back)
+    assert 0.0 <= beats.age_s() < 0.05
+    time.sleep(0.2)
+    assert 0.2 <= beats.age_s() < 0.3
 
 
 class Dashboard(threading.Thread):
