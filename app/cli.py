@@ -205,6 +205,26 @@ def cmd_bench_suction(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_real(args: argparse.Namespace) -> int:
+    from app.lab.real_bench import find_clips, run_real_benchmark, table
+
+    clips = find_clips(args.clips, args.select or ())
+    sheets = None if args.no_sheets else args.sheets
+    result = run_real_benchmark(clips, frames=args.frames, sheets=sheets, tiles=args.tiles,
+                                decide=args.decide)
+    limit = "whole clips" if args.frames is None else f"at most {args.frames} frames a clip"
+    print(f"Real footage, default configuration, an advisory session (decide: {args.decide}), "
+          f"{limit} ({result['seconds']:.0f} s)")
+    print(table(result["rows"]))
+    if sheets is not None:
+        print(f"contact sheets: {sheets}/")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=1))
+        print(f"json: {args.json}")
+    return 0
+
+
 def _workers(workers: int | None) -> int | None:
     """--workers N: N tasks at once on a local Ray (the sweep machinery); None: in process."""
     if workers is None:
@@ -325,6 +345,27 @@ def build_parser() -> argparse.ArgumentParser:
     bench_suction.add_argument("--workers", type=int, help="run N trials at once on a local "
                                "Ray (clearfield sweep's machinery); default: in this process")
     bench_suction.set_defaults(func=cmd_bench_suction)
+    bench_real = bench_commands.add_parser(
+        "real", help="the default detector and an advisory session over your own clips: "
+        "share flagged, paths ready, proposals, contact sheets")
+    bench_real.add_argument("clips", type=Path, nargs="+", metavar="CLIP|DIR",
+                            help="video files, or folders (their videos; a folder of images "
+                            "is one clip)")
+    bench_real.add_argument("--clips", dest="select", action="append", metavar="GLOB",
+                            help="only the clips whose file name matches (repeatable)")
+    bench_real.add_argument("--frames", type=int, help="at most N frames a clip "
+                            "(default: whole clips)")
+    bench_real.add_argument("--decide", choices=("wait", "veto"), default="wait",
+                            help="nobody decides, each proposal stays open until it expires "
+                            "(default), or each is vetoed as it opens")
+    bench_real.add_argument("--sheets", type=Path, default=Path("bench-out/real"),
+                            metavar="DIR", help="a contact sheet JPEG per clip here "
+                            "(default bench-out/real)")
+    bench_real.add_argument("--no-sheets", action="store_true", help="write no contact sheets")
+    bench_real.add_argument("--tiles", type=int, default=8, help="frames on a contact sheet")
+    bench_real.add_argument("--json", type=Path, metavar="FILE", help="write the figures, "
+                            "per clip and per frame, as JSON")
+    bench_real.set_defaults(func=cmd_bench_real)
     from app.web.serve import add_parser as add_serve
     add_serve(commands)
     from app.ros.check import add_parser as add_robot

@@ -20,6 +20,9 @@ soak   - 10 minutes of real-time closed-loop trials under 10 dashboard clients; 
          and latency in the first and the last minute.
 sweep  - bench suction --trials 10 on the sweep machinery (Ray), 1 worker then 2: the
          speed-up and whether both give the same figures per seed.
+real   - the default detector and an advisory session over the real clips in
+         ../shared/data/real/ (skipped without them): share of the frame flagged, frames
+         with a path ready, proposals and the time to the first; contact sheets.
 suction_diagnosis - paper-mode trials with one change at a time (not part of all).
 Results also go to bench-out/<name>.json.
 """
@@ -36,6 +39,7 @@ from bench import (
     detect,
     faults,
     flow_epe,
+    real,
     serve,
     sim,
     soak,
@@ -52,7 +56,8 @@ def main() -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("which", nargs="?", default="all",
                         choices=("speed", "sim", "detect", "ablation", "flow_epe", "suction",
-                                 "serve", "faults", "soak", "sweep", "suction_diagnosis", "all"))
+                                 "serve", "faults", "soak", "sweep", "real", "suction_diagnosis",
+                                 "all"))
     parser.add_argument("--out", type=Path, default=Path("bench-out"))
     args = parser.parse_args()
     print(f"machine: {describe()}\n")
@@ -60,7 +65,7 @@ def main() -> int:
     for name, module in (("speed", speed), ("sim", sim), ("detect", detect),
                          ("ablation", ablation), ("flow_epe", flow_epe), ("suction", suction),
                          ("serve", serve), ("faults", faults), ("soak", soak),
-                         ("sweep", sweep)):
+                         ("sweep", sweep), ("real", real)):
         if args.which in (name, "all"):
             results = module.run(args.out)
             (args.out / f"{name}.json").write_text(json.dumps(results, indent=1))
