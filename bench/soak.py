@@ -1,5 +1,7 @@
 """The soak: `clearfield serve` for 10 minutes of real-time closed-loop trials, one after
 another, under 10 dashboard clients; memory and latency at the start and at the end.
+Before them, the engine's memory per trial: 8 paper-mode trials, headless and
+auto-approved, with the engine's resident memory before the first and after each.
 
 The server runs as a user starts it (its own process, the engine in another, the 3D view
 on), allowed to auto-approve so that the simulated arm executes without a person. Ten
@@ -8,9 +10,12 @@ Every 2 s the driver times a `GET /api/state`; every 15 s, during an execution w
 is one, an abort. Each trial runs until it ends (the field is clear, or its time is up),
 and the next one starts. Reported for the first and the last minute: the resident memory
 of the server and of the engine, the state's and the abort's latency; over the run: the
-trials, their outcome, and any answer that was not a success.
+trials, their outcome, the engine's memory at each trial's end, and any answer that was
+not a success.
 
-    python -m bench.soak [--seconds 600]      (part of `python -m bench all`)
+    python -m bench.soak [--seconds 600] [--paper-trials 8]   (part of `python -m bench all`)
+
+`--seconds 0` runs the paper-mode trials alone.
 """
 
 from __future__ import annotations
@@ -27,11 +32,12 @@ from pathlib import Path
 
 import httpx
 
-from app.web.users import OPERATOR, session_cookie
+from app.web.users import OPERATOR, digest, session_cookie
 from bench.serve import _free_port
 
 SECONDS = 600.0
 WINDOW_S = 60.0  # "start" is the first minute, "end" the last
+PAPER_TRIALS = 8  # the memory per trial: this many paper-mode trials before the soak
 
 
 def rss_mb(pid: int) -> float:
@@ -62,7 +68,32 @@ def _p99(values: list[float]) -> float:
     return ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
 
 
-def run(out_dir: Path, seconds: float = SECONDS, clients: int = 10) -> dict:
+def engine_mb(server_pid: int) -> float:
+    """The engine's resident memory (the server's child processes), MB."""
+    engines = children(server_pid)
+    return sum(rss_mb(p) for p in engines) if engines else float("nan")
+
+
+def paper_trials(api: httpx.Client, server_pid: int, n: int, seed: int = 100) -> list[float]:
+    """`n` paper-mode trials, headless and auto-approved, one after another: the engine's
+    RSS (MB) before the first and after each has ended (n + 1 figures)."""
+    memory = [engine_mb(server_pid)]
+    for k in range(n):
+        response = api.post("/api/trials", json={"mode": "paper", "auto_approve": True,
+                                                 "realtime": False, "seed": seed + k})
+        response.raise_for_status()
+        trial_id = response.json()["id"]
+        deadline = time.monotonic() + 300
+        while api.get(f"/api/trials/{trial_id}").json()["status"] == "running":
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"paper-mode trial {trial_id} did not end in 300 s")
+            time.sleep(0.25)
+        memory.append(engine_mb(server_pid))
+    return memory
+
+
+def run(out_dir: Path, seconds: float = SECONDS, clients: int = 10,
+        paper_n: int = PAPER_TRIALS) -> dict:
     token = secrets.token_urlsafe(24)
     port, viser_port = _free_port(), _free_port()
     url = f"http://127.0.0.1:{port}"
@@ -89,11 +120,14 @@ def run(out_dir: Path, seconds: float = SECONDS, clients: int = 10) -> dict:
                 if time.monotonic() > deadline:
                     raise RuntimeError("the server did not start")
                 time.sleep(0.2)
-            cookie = f"clearfield_session={session_cookie(token, OPERATOR)}"
-            load = subprocess.Popen(
-                [sys.executable, "-m", "bench.serve_clients", f"ws://127.0.0.1:{port}/api/live",
-                 cookie, "--seconds", str(seconds), "--clients", str(clients), "--slow", "1"],
-                stdout=subprocess.PIPE, text=True)
+            paper_mb = paper_trials(api, server.pid, paper_n)
+            cookie = f"clearfield_session={session_cookie(token, OPERATOR, digest(token))}"
+            if seconds > 0:
+                load = subprocess.Popen(
+                    [sys.executable, "-m", "bench.serve_clients",
+                     f"ws://127.0.0.1:{port}/api/live", cookie, "--seconds", str(seconds),
+                     "--clients", str(clients), "--slow", "1"], stdout=subprocess.PIPE,
+                    text=True)
             start = time.monotonic()
             next_state = next_abort = next_memory = start
             seed, trial_id = 0, None
@@ -134,17 +168,18 @@ def run(out_dir: Path, seconds: float = SECONDS, clients: int = 10) -> dict:
                             trials.append({"id": trial_id, "status": row["status"],
                                            "seconds": t - began, "suctioned_pct":
                                            row["metrics"].get("liquid_suctioned_pct"),
-                                           "end": row["metrics"].get("end_reason")})
+                                           "end": row["metrics"].get("end_reason"),
+                                           "engine_mb": engine_mb(server.pid)})
                             trial_id = None
                     next_state = now + 2.0
                 if now >= next_memory:
-                    engines = children(server.pid)
                     samples.append({"t": t, "kind": "server_mb", "value": rss_mb(server.pid)})
-                    samples.append({"t": t, "kind": "engine_mb", "value": sum(
-                        rss_mb(p) for p in engines) if engines else float("nan")})
+                    samples.append({"t": t, "kind": "engine_mb",
+                                    "value": engine_mb(server.pid)})
                     next_memory = now + 10.0
                 time.sleep(0.05)
-            clients_report = json.loads(load.communicate(timeout=120)[0])
+            clients_report = (json.loads(load.communicate(timeout=120)[0])
+                              if load is not None else None)
         finally:
             if load is not None and load.poll() is None:
                 load.kill()
@@ -165,20 +200,32 @@ def run(out_dir: Path, seconds: float = SECONDS, clients: int = 10) -> dict:
                          "start_p99": _p99(window(kind, True)),
                          "end_p99": _p99(window(kind, False)),
                          "n": sum(s["kind"] == kind for s in samples)}
-    frames = [c["fps"] for c in clients_report["clients"] if c["delay_s"] == 0]
+    reported = clients_report["clients"] if clients_report else []
+    frames = [c["fps"] for c in reported if c["delay_s"] == 0]
     memory = [[round(s["t"], 1), s["kind"], round(s["value"], 1)] for s in samples
               if s["kind"].endswith("_mb")]
-    result = {"seconds": seconds, "clients_n": clients, "trials": trials, "memory": memory,
+    result = {"seconds": seconds, "clients_n": clients, "paper_engine_mb": paper_mb,
+              "trials": trials, "memory": memory,
               "figures": figures, "failures": failures, "server_log_bytes": log_bytes,
               "server_log_tail": log_tail,
               "client_fps_min": min(frames, default=float("nan")),
-              "client_latency_ms_p99": _p99([v for c in clients_report["clients"]
-                                             for v in c["latency_ms"]])}
+              "client_latency_ms_p99": _p99([v for c in reported for v in c["latency_ms"]])}
     _print(result)
     return result
 
 
 def _print(r: dict) -> None:
+    paper = r["paper_engine_mb"]
+    steps = [b - a for a, b in zip(paper[1:-1], paper[2:], strict=True)]  # after trial 1
+    print(f"Engine memory per trial: {len(paper) - 1} paper-mode trials, headless, "
+          "auto-approved (before the soak, no clients)")
+    print("  engine RSS, MB, before the first and after each: "
+          + ", ".join(f"{v:.0f}" for v in paper))
+    if steps:
+        print(f"  after the first trial: {statistics.mean(steps):+.1f} MB a trial on average "
+              f"({paper[-1] - paper[1]:+.0f} MB over {len(steps)} trials)")
+    if r["seconds"] <= 0:
+        return
     done = r["trials"]
     print(f"Soak: {r['seconds']:.0f} s of real-time closed-loop trials under "
           f"{r['clients_n']} dashboard clients; {len(done)} trials ended")
@@ -196,6 +243,8 @@ def _print(r: dict) -> None:
     pct = [t["suctioned_pct"] for t in done if t["suctioned_pct"] is not None]
     print(f"  trials: {outcomes}; liquid removed median {_median(pct):.2f} %; "
           f"trial length median {_median([t['seconds'] for t in done]):.0f} s")
+    print("  engine RSS at each trial's end, MB: "
+          + ", ".join(f"{t['engine_mb']:.0f}" for t in done))
     print(f"  live clients: slowest normal client {r['client_fps_min']:.1f} frames/s, "
           f"frame latency p99 {r['client_latency_ms_p99']:.0f} ms")
     print(f"  answers that were not a success: {len(r['failures'])}"
@@ -210,8 +259,10 @@ if __name__ == "__main__":
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=SECONDS)
     parser.add_argument("--clients", type=int, default=10)
+    parser.add_argument("--paper-trials", type=int, default=PAPER_TRIALS,
+                        help="paper-mode trials for the memory per trial, before the soak")
     a = parser.parse_args()
     out = Path("bench-out")
     out.mkdir(exist_ok=True)
-    result = run(out, a.seconds, a.clients)
+    result = run(out, a.seconds, a.clients, a.paper_trials)
     (out / "soak.json").write_text(json.dumps(result, indent=1))

@@ -10,6 +10,7 @@ server stops it. Why a second process: docs/architecture.md.
 
 from __future__ import annotations
 
+import gc
 import logging
 import multiprocessing
 import threading
@@ -86,6 +87,19 @@ class Outbox:
                 return
 
 
+def collect_ended_trials() -> int:
+    """Free the trials that have ended and been replaced, now; returns the objects freed.
+
+    A trial's objects refer to one another in cycles (the world and its camera, the loop
+    and the supervisor's hook on it), which only CPython's full collection frees, and the
+    engine makes too few lasting objects for one to run by itself: each replaced trial
+    stayed, about 12 MB (docs/results.md). Called once a new trial has started: the one it
+    replaced is garbage by then and nothing executes (the new trial has proposed nothing,
+    the old one's arm holds), so the pause (50-60 ms) delays no abort of a moving arm.
+    """
+    return gc.collect()
+
+
 def _serve_aborts(supervisor, aborts) -> None:  # pragma: no cover - subprocess
     """Aborts on a pipe and a thread of their own: never queued behind another command."""
     while True:
@@ -144,6 +158,9 @@ def _engine_main(settings: Settings, commands, out, aborts) -> None:  # pragma: 
                 commands.send(("ok", getattr(supervisor, name)(*args, **kwargs)))
             except Exception as error:  # noqa: BLE001 - handed back to the caller
                 commands.send(("error", error, traceback.format_exc()))
+                continue
+            if name == "start_trial":
+                collect_ended_trials()
     finally:
         supervisor.stop()
         if viser_server is not None:

@@ -20,7 +20,7 @@ from app.web.users import Grant
 __all__ = ["CHECK_S", "PER_CREDENTIAL", "TOTAL", "StreamLimit", "Streams"]
 
 CHECK_S = 0.25  # how often an open stream checks its credential
-PER_CREDENTIAL = 8  # a dashboard uses 2 (live, 3D view); a few tabs' worth
+PER_CREDENTIAL = 16  # a dashboard uses 2 (live, 3D view): eight tabs, or a benchmark's 10 clients
 TOTAL = 64  # in all; app.web.application keeps it under half the connection cap
 
 
