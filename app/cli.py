@@ -148,8 +148,29 @@ def cmd_sim_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim_composite(args: argparse.Namespace) -> int:
+    from app.lab.composite_bench import composite_clip, write_composite
+
+    if args.frames < 2:
+        raise InputError(f"--frames must be at least 2, got {args.frames}")
+    composite, fps = composite_clip(args.clip, args.seed, frames=args.frames)
+    write_composite(composite, fps, args.out)
+    n, h, w = composite.masks.shape
+    print(f"{args.clip.name}: {n} frames of {w}x{h}, bleeding from frame "
+          f"{composite.start_frame}, blood on {100 * composite.masks[-1].mean():.1f} % of the "
+          f"last, in {args.out} (composite.mp4, truth.npz, ground_truth.npz, composite.json)")
+    return 0
+
+
 def cmd_bench_detect(args: argparse.Namespace) -> int:
-    from app.lab.detect_bench import ALL_SCENES, box_plot, run_detection_benchmark, table
+    from app.lab.detect_bench import (
+        ALL_SCENES,
+        box_plot,
+        real_scenes,
+        run_detection_benchmark,
+        table,
+    )
+    from app.lab.real_bench import SHARED_REAL
     from sim.scenes import DETECTION_SCENES
     from sim.scope import MOTION_SCENES
 
@@ -159,15 +180,26 @@ def cmd_bench_detect(args: argparse.Namespace) -> int:
     config = PipelineConfig.paper() if args.preset == "paper" else PipelineConfig()
     observations = OBSERVATIONS if args.observation == "both" else \
         (config.observation,) if args.observation == "preset" else (args.observation,)
-    scenes = {"still": DETECTION_SCENES, "motion": MOTION_SCENES, "all": ALL_SCENES}[args.scenes]
+    if args.scenes == "real":
+        scenes = real_scenes()
+        if not scenes:
+            raise InputError(f"--scenes real: no clips in {SHARED_REAL}")
+    else:
+        scenes = {"still": DETECTION_SCENES, "motion": MOTION_SCENES,
+                  "all": ALL_SCENES}[args.scenes]
+    if args.real_frames < 2:
+        raise InputError(f"--real-frames must be at least 2, got {args.real_frames}")
     runs = len(scenes) * len(flows) * len(observations)
     with Progress("bench detect", runs, unit="runs") as bar:
         result = run_detection_benchmark(flows, config, frames=args.frames, scenes=scenes,
                                          on_step=lambda _: bar.advance(),
                                          observations=observations,
-                                         workers=_workers(args.workers))
-    print(f"Detection IoU, {result['frames']} frames a scene at 640x480, preset {args.preset}, "
-          f"{result['seconds']:.0f} s")
+                                         workers=_workers(args.workers),
+                                         real_frames=args.real_frames)
+    where = (f"real clips with a simulated bleed, at most {args.real_frames} frames a clip "
+             f"at up to 640 px wide" if args.scenes == "real"
+             else f"{result['frames']} frames a scene at 640x480")
+    print(f"Detection IoU, {where}, preset {args.preset}, {result['seconds']:.0f} s")
     print(table(result["rows"]))
     if args.plot:
         box_plot(result, args.plot)
@@ -211,11 +243,15 @@ def cmd_bench_real(args: argparse.Namespace) -> int:
     clips = find_clips(args.clips, args.select or ())
     sheets = None if args.no_sheets else args.sheets
     result = run_real_benchmark(clips, frames=args.frames, sheets=sheets, tiles=args.tiles,
-                                decide=args.decide)
+                                decide=args.decide, composite=args.composite)
     limit = "whole clips" if args.frames is None else f"at most {args.frames} frames a clip"
     print(f"Real footage, default configuration, an advisory session (decide: {args.decide}), "
           f"{limit} ({result['seconds']:.0f} s)")
     print(table(result["rows"]))
+    if args.composite:
+        ious = [r["composite_iou"] for r in result["rows"]]
+        print(f"composite: a simulated bleed on at most 120 frames a clip, mean IoU over "
+              f"frames; over the clips {np.mean(ious):.3f}")
     if sheets is not None:
         print(f"contact sheets: {sheets}/")
     if args.json:
@@ -301,6 +337,16 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--height", type=int, default=480)
     export.add_argument("--out", type=Path, required=True)
     export.set_defaults(func=cmd_sim_export)
+    composite = sim_commands.add_parser(
+        "composite", help="lay a simulated bleed over a real clip and write it with its exact "
+        "truth (composite.mp4, truth.npz, ground_truth.npz, composite.json)")
+    composite.add_argument("clip", type=Path, help="a video file or a folder of frames")
+    composite.add_argument("--out", type=Path, required=True)
+    composite.add_argument("--frames", type=int, default=120,
+                           help="the clip's first N frames (default 120)")
+    composite.add_argument("--seed", type=int, help="the bleed's seed (default: from the "
+                           "clip's name, as the benchmarks use)")
+    composite.set_defaults(func=cmd_sim_composite)
     scenes = sim_commands.add_parser("scenes", help="list the simulated scenes")
     scenes.set_defaults(func=cmd_sim_scenes)
     from app.ros.sim_node import add_parser as add_sim_ros
@@ -319,8 +365,13 @@ def build_parser() -> argparse.ArgumentParser:
                               help="the HMM's evidence: the preset's own (default), the "
                                    "paper's threshold, the learned observation model, or "
                                    "both side by side")
-    bench_detect.add_argument("--scenes", choices=("all", "still", "motion"), default="all",
-                              help="the six still-scope scenes, the motion scenes, or both")
+    bench_detect.add_argument("--scenes", choices=("all", "still", "motion", "real"),
+                              default="all",
+                              help="the six still-scope scenes, the motion scenes, both, or "
+                              "real: the clips in ../shared/data/real/ with a simulated bleed "
+                              "composited on (real:<clip stem>, exact truth)")
+    bench_detect.add_argument("--real-frames", type=int, default=120,
+                              help="frames of each real clip composited (default 120)")
     bench_detect.add_argument("--plot", type=Path, help="write a box plot (PNG)")
     bench_detect.add_argument("--workers", type=int, help="run N scenes at once on a local "
                               "Ray (clearfield sweep's machinery); default: in this process")
@@ -365,6 +416,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench_real.add_argument("--tiles", type=int, default=8, help="frames on a contact sheet")
     bench_real.add_argument("--json", type=Path, metavar="FILE", help="write the figures, "
                             "per clip and per frame, as JSON")
+    bench_real.add_argument("--composite", action="store_true", help="also the IoU of the "
+                            "detector on each clip with a simulated bleed composited on "
+                            "(clearfield sim composite), against its exact truth")
     bench_real.set_defaults(func=cmd_bench_real)
     from app.web.serve import add_parser as add_serve
     add_serve(commands)

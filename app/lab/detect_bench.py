@@ -9,29 +9,57 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 
+from app.lab.composite_bench import REAL_FRAMES, clip_seed, composite_clip
 from app.lab.evaluation import METHODS, score_stream
+from app.lab.real_bench import SHARED_REAL, VIDEO_SUFFIXES
 from core import PipelineConfig
 from sim.field import SurgicalField, record
 from sim.scenes import DETECTION_SCENES
 from sim.scope import MOTION_SCENES, motion_frames
 
-__all__ = ["ALL_SCENES", "BENCH_FRAMES", "BENCH_SEEDS", "box_plot", "run_detection_benchmark",
-           "scene_frames", "table", "variant"]
+__all__ = ["ALL_SCENES", "BENCH_FRAMES", "BENCH_SEEDS", "REAL_PREFIX", "box_plot",
+           "real_scenes", "run_detection_benchmark", "scene_frames", "table", "variant"]
 
 BENCH_FRAMES = 61  # as the paper's simulated scenes
+REAL_PREFIX = "real:"  # composites of sim.composite over the real clips in SHARED_REAL
 ALL_SCENES = DETECTION_SCENES + MOTION_SCENES  # still scope, then moving things
 # Fixed, never tuned on: the still scenes' as they always were, the motion scenes' apart.
 BENCH_SEEDS = {name: 1000 + i for i, name in enumerate(DETECTION_SCENES)} \
     | {name: 2000 + i for i, name in enumerate(MOTION_SCENES)}
 
 
+def real_scenes(folder: Path = SHARED_REAL) -> tuple[str, ...]:
+    """`real:<clip stem>` for each video in the folder (none when it is missing): a bleed of
+    sim.composite over the clip's first REAL_FRAMES frames (app.lab.composite_bench)."""
+    if not folder.is_dir():
+        return ()
+    return tuple(f"{REAL_PREFIX}{p.stem}" for p in sorted(folder.iterdir())
+                 if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES)
+
+
+def _real_clip(scene: str, folder: Path = SHARED_REAL) -> Path:
+    stem = scene.removeprefix(REAL_PREFIX)
+    found = [p for p in sorted(folder.glob(f"{stem}.*")) if p.suffix.lower() in VIDEO_SUFFIXES]
+    if not found:
+        raise ValueError(f"{scene}: no clip {stem}.* in {folder}")
+    return found[0]
+
+
 def scene_frames(scene: str, frames: int = BENCH_FRAMES, variant: int = 0
                  ) -> tuple[list, dict]:
     """The scene's benchmark sequence: (images, {frame: truth mask}); `variant` > 0 renders
-    it at another seed (BENCH_SEEDS + 100 x variant), for sweeps over seeds."""
+    it at another seed (BENCH_SEEDS + 100 x variant), for sweeps over seeds. A `real:` scene
+    is the composite of its clip's first `frames` frames (REAL_FRAMES at most, fewer if the
+    clip is shorter), at the clip's seed (clip_seed) + 100 x variant."""
+    if scene.startswith(REAL_PREFIX):
+        path = _real_clip(scene)
+        composite, _ = composite_clip(path, clip_seed(path) + 100 * variant,
+                                      frames=min(frames, REAL_FRAMES))
+        return list(composite.frames), dict(enumerate(composite.masks))
     seed = BENCH_SEEDS[scene] + 100 * variant
     if scene in MOTION_SCENES:
         return motion_frames(scene, frames, seed=seed)
@@ -48,11 +76,14 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
                             frames: int = BENCH_FRAMES,
                             on_step: Callable[[str], None] | None = None,
                             observations: Sequence[str] = ("threshold",),
-                            workers: int | None = None) -> dict:
+                            workers: int | None = None, real_frames: int = REAL_FRAMES) -> dict:
     """Score every scene with every flow backend and every kind of HMM evidence, in this
     process or, with `workers`, as that many tasks at once on a local Ray (app.lab.sweep;
     the config must then be the default or the paper's preset);
     returns {"rows": [...], "per_frame": {...}}.
+
+    `real:` scenes (real_scenes) are composites of `real_frames` frames (fewer where the
+    clip is shorter), in this process only.
 
     Each row holds scene, flow, observation, method, mean_iou, median_iou and frames;
     per_frame maps "scene/variant/method" to the list of per-frame IoUs (for the box
@@ -61,11 +92,14 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
     config = config or PipelineConfig()
     rows, per_frame = [], {}
     tic = time.perf_counter()
+    if workers is not None and any(s.startswith(REAL_PREFIX) for s in scenes):
+        raise ValueError("the real composites run in this process; leave out --workers")
     done = None if workers is None else \
         _on_workers(config, flows, scenes, frames, observations, workers, on_step)
     for scene in scenes:
         if done is None:
-            images, truth = scene_frames(scene, frames)
+            images, truth = scene_frames(
+                scene, real_frames if scene.startswith(REAL_PREFIX) else frames)
         for flow in flows:
             for observation in observations:
                 if done is None:
@@ -130,25 +164,28 @@ def table(rows: list[dict]) -> str:
     index = {(r["scene"], _label(r), r["method"]): r for r in rows}
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
     flows = list(dict.fromkeys(_label(r) for r in rows))
-    lines = [f"{'scene':>15} {'flow':>16} {'pipeline mean/median':>22} "
+    width = max([15, *(len(s) for s in scenes)])
+    lines = [f"{'scene':>{width}} {'flow':>16} {'pipeline mean/median':>22} "
              f"{'threshold mean/median':>22}"]
     for scene in scenes:
         for flow in flows:
             p, t = index[(scene, flow, "pipeline")], index[(scene, flow, "threshold")]
-            lines.append(f"{scene:>15} {flow:>16} {p['mean_iou']:12.3f} / {p['median_iou']:.3f}"
-                         f" {t['mean_iou']:12.3f} / {t['median_iou']:.3f}")
+            lines.append(f"{scene:>{width}} {flow:>16} {p['mean_iou']:12.3f} / "
+                         f"{p['median_iou']:.3f} {t['mean_iou']:12.3f} / {t['median_iou']:.3f}")
     still = [s for s in scenes if s in DETECTION_SCENES]
     moving = [s for s in scenes if s in MOTION_SCENES]
+    real = [s for s in scenes if s.startswith(REAL_PREFIX)]
     groups = {"still scenes": still, "motion scenes": moving}
     if still and moving:
-        groups["all scenes"] = scenes
+        groups["all scenes"] = still + moving
+    groups["real composites"] = real
     for label, group in groups.items():
         if not group:
             continue
         for flow in flows:
             p = np.mean([index[(s, flow, "pipeline")]["mean_iou"] for s in group])
             t = np.mean([index[(s, flow, "threshold")]["mean_iou"] for s in group])
-            lines.append(f"{label:>15} {flow:>16} {p:12.3f}{'':8} {t:12.3f}")
+            lines.append(f"{label:>{width}} {flow:>16} {p:12.3f}{'':8} {t:12.3f}")
     return "\n".join(lines)
 
 

@@ -173,7 +173,7 @@ def _advisory_session(path: Path, decide: str):
 
 def run_clip(path: Path, *, frames: int | None = None, sheet: Path | None = None,
              tiles: int = SHEET_TILES, decide: str = "wait",
-             on_frame: Callable[[int], None] | None = None) -> dict:
+             on_frame: Callable[[int], None] | None = None, composite: bool = False) -> dict:
     """One clip through an advisory session: its row of figures (see docs/cli.md).
 
     Args:
@@ -183,6 +183,9 @@ def run_clip(path: Path, *, frames: int | None = None, sheet: Path | None = None
         tiles: frames on the sheet.
         decide: "wait" (nobody decides) or "veto" (each proposal vetoed when it opens).
         on_frame: called with each frame's index once it is detected.
+        composite: also score the default detector on the clip with a simulated bleed
+            composited on (app.lab.composite_bench): the row's `composite_iou` and the
+            other `composite_*` fields, its per-frame IoU in per_frame["composite_iou"].
     """
     if decide not in DECISIONS:
         raise ValueError(f"decide must be one of {', '.join(DECISIONS)}, got {decide!r}")
@@ -242,6 +245,12 @@ def run_clip(path: Path, *, frames: int | None = None, sheet: Path | None = None
            "decide": decide, "frames_dropped": int(getattr(session.frames, "dropped", 0)),
            "seconds": wall_s, "seconds_per_frame": wall_s / n,
            "per_frame": {"flagged": [round(v, 5) for v in flagged], "ready": ready}}
+    if composite:
+        from app.lab.composite_bench import composite_clip, score_composite
+
+        scored = score_composite(composite_clip(path)[0])
+        row["per_frame"]["composite_iou"] = scored.pop("per_frame")["iou"]
+        row.update(scored)
     if sheet is not None and thumbs:
         chosen = sorted(thumbs) if targets is not None else sheet_frames(n, tiles)
         header = (f"{path.name}: {n} frames at {fps:g} fps, flagged {100 * row['flagged_mean']:.1f}"
@@ -256,7 +265,8 @@ def run_clip(path: Path, *, frames: int | None = None, sheet: Path | None = None
 
 def run_real_benchmark(clips: Sequence[Path], *, frames: int | None = None,
                        sheets: Path | None = None, tiles: int = SHEET_TILES,
-                       decide: str = "wait", progress: bool = True) -> dict:
+                       decide: str = "wait", progress: bool = True,
+                       composite: bool = False) -> dict:
     """Every clip through `run_clip`, a progress bar each on stderr; {"rows", "seconds"}."""
     if frames is not None and frames < 2:
         raise InputError(f"--frames must be at least 2, got {frames}")
@@ -271,21 +281,32 @@ def run_real_benchmark(clips: Sequence[Path], *, frames: int | None = None,
         if progress:
             with Progress(clip.name, total) as bar:
                 rows.append(run_clip(clip, frames=frames, sheet=sheet, tiles=tiles,
-                                     decide=decide, on_frame=lambda _: bar.advance()))
+                                     decide=decide, on_frame=lambda _: bar.advance(),
+                                     composite=composite))
         else:
-            rows.append(run_clip(clip, frames=frames, sheet=sheet, tiles=tiles, decide=decide))
+            rows.append(run_clip(clip, frames=frames, sheet=sheet, tiles=tiles, decide=decide,
+                                 composite=composite))
     return {"rows": rows, "seconds": time.perf_counter() - began, "decide": decide,
             "frames_limit": frames}
 
 
 def table(rows: Sequence[dict]) -> str:
-    """The rows as a Markdown table a person can read (and docs/results.md shows)."""
+    """The rows as a Markdown table a person can read (and docs/results.md shows); with
+    `composite_iou` in the rows (run_clip's `composite`), the composite's IoU and the share
+    outside its truth flagged too."""
+    extra = any("composite_iou" in r for r in rows)
     lines = ["| clip | fps | frames | flagged mean % | max % | path ready | proposals | "
-             "first proposal s | s/frame |", "|---|---|---|---|---|---|---|---|---|"]
+             "first proposal s | s/frame |" + (" composite IoU | outside flagged % |"
+                                               if extra else ""),
+             "|---|---|---|---|---|---|---|---|---|" + ("---|---|" if extra else "")]
     for r in rows:
         first = "-" if r["first_proposal_s"] is None else f"{r['first_proposal_s']:.2f}"
-        lines.append(f"| {r['clip']} | {r['fps']:g} | {r['frames']} | "
-                     f"{100 * r['flagged_mean']:.1f} | {100 * r['flagged_max']:.1f} | "
-                     f"{r['ready_frames']} | {r['proposals']} | {first} | "
-                     f"{r['seconds_per_frame']:.3f} |")
+        line = (f"| {r['clip']} | {r['fps']:g} | {r['frames']} | "
+                f"{100 * r['flagged_mean']:.1f} | {100 * r['flagged_max']:.1f} | "
+                f"{r['ready_frames']} | {r['proposals']} | {first} | "
+                f"{r['seconds_per_frame']:.3f} |")
+        if extra:
+            line += (f" {r['composite_iou']:.3f} | {100 * r['composite_outside']:.1f} |"
+                     if "composite_iou" in r else " - | - |")
+        lines.append(line)
     return "\n".join(lines)
