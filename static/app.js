@@ -67,6 +67,19 @@ function connect() {
   };
 }
 
+// Why nothing is proposed, in words: a surgeon must not have to guess whether the
+// detector sees no bleeding, or sees it and is still building a path.
+function whyNothing(state) {
+  const f = state.figures;
+  if (!state.phase || !f) return "No trajectory proposed.";
+  if (state.phase === "EXECUTING") return "Executing.";
+  if (state.fault) return "No trajectory proposed: the arm is holding.";
+  if (!(f.blood_area_pct > 0)) return "No trajectory proposed: no flowing blood detected.";
+  const area = `flowing blood on ${f.blood_area_pct.toFixed(1)} % of the view`;
+  return f.path_ready ? `No trajectory proposed yet: ${area}, a path is ready.`
+    : `No trajectory proposed: ${area}, not yet a path long enough to follow.`;
+}
+
 async function showFrame(buffer) {
   const view = new DataView(buffer);
   const headerLength = view.getUint32(0);
@@ -168,7 +181,7 @@ function showState(state) {
   $("veto").disabled = !open || ui.busy || ui.observer;
   const box = $("proposal");
   if (!p) {
-    box.className = "proposal empty"; box.textContent = "No trajectory proposed.";
+    box.className = "proposal empty"; box.textContent = whyNothing(state);
   } else {
     box.className = "proposal";
     const left = Math.max(0, p.expires_s - state.figures.time_s);
@@ -307,7 +320,7 @@ async function start() {
     if (ui.observer) {
       $("abort").disabled = true;
       $("abort").title = "An observer cannot abort: a surgeon's dashboard must be open";
-      $("new-trial").hidden = true;
+      $("new-trial").closest("details").hidden = true;  // starting trials is a decision too
     }
   } catch (error) {
     sessionStorage.removeItem(TOKEN_KEY);

@@ -210,6 +210,7 @@ class SimSession:
         result, fluid, m = self.loop.last_result, self.trial.field.fluid, self.trial.metrics
         return {"time_s": self.time_s,
                 "blood_area_pct": float(result.region.mean() * 100.0) if result else 0.0,
+                "path_ready": bool(result.ready) if result else False,
                 "liquid_injected_ml": fluid.injected_ml,
                 "liquid_remaining_ml": fluid.present_ml,
                 "liquid_suctioned_pct": m.liquid_suctioned_pct,
@@ -300,6 +301,7 @@ class VideoSession:
         frame = self.loop.last_frame
         return {"time_s": self.time_s,
                 "blood_area_pct": float(result.region.mean() * 100.0) if result else 0.0,
+                "path_ready": bool(result.ready) if result else False,
                 "frame": None if frame is None else frame.index,
                 "frames_dropped": getattr(self.frames, "dropped", 0),
                 "proposals": self.loop.metrics.proposals}

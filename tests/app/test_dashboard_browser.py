@@ -240,3 +240,34 @@ def test_the_3d_view_runs_behind_the_token_under_its_policy(tmp_path, browser):
         assert page.evaluate("document.getElementById('viser').getAttribute('src')") == \
             "/viser/"
         assert problems == []
+
+
+@pytest.mark.slow
+def test_an_observer_watching_a_quiet_field_is_told_why_nothing_is_proposed(tmp_path, browser):
+    """Nothing bleeds: the panel says so ("no flowing blood detected") rather than leaving
+    the surgeon to guess; and an observer's dashboard offers no decision and no abort."""
+    from app.web.session import SourceSpec
+    from app.web.settings import Settings
+    from app.web.users import OBSERVER, UserBook
+    from tests.app.conftest import LiveServer
+    from tests.fixtures.bleed_video import write_bleed_video
+
+    path = tmp_path / "quiet.mp4"
+    write_bleed_video(path, seconds=6.0, bleed_at_s=1e9)  # tissue breathing, no blood
+    settings = Settings(token=TOKEN, db_path=str(tmp_path / "records.db"), viser_port=0,
+                        allowed_hosts=("127.0.0.1", "localhost"),
+                        spec=SourceSpec(str(path), arm="none", loop=True), start_trial=True)
+    with UserBook(settings.db_path) as book:
+        olga = book.add("olga", OBSERVER)
+    with LiveServer(settings) as server:
+        page = probe_page(browser, viewport={"width": 1400, "height": 1000})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{server.url}/#token={olga}")
+        page.wait_for_function("document.body.dataset.frames > 20", timeout=30_000)
+        assert "no flowing blood detected" in page.text_content("#proposal")
+        assert "observer" in page.text_content("#who")
+        assert page.is_disabled("#abort") and page.is_disabled("#approve")
+        OUT.mkdir(exist_ok=True)
+        page.screenshot(path=str(OUT / "dashboard-quiet-observer.png"), full_page=True)
+        assert errors == []
