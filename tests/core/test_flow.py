@@ -24,6 +24,7 @@ from core.flow import (
     flow_magnitude,
     make_flow,
 )
+from tests.samples import missing
 
 SAMPLES = Path(__file__).resolve().parents[2].parent / "shared" / "flow-samples"
 CHAIRS = ("0000000", "0000002", "0000004", "0000006")
@@ -244,7 +245,7 @@ CHAIRS_ESTIMATORS = {
 @pytest.fixture(scope="module")
 def chairs() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     if not SAMPLES.is_dir():
-        pytest.skip(f"flow samples not found at {SAMPLES}")
+        missing(f"flow samples not found at {SAMPLES}")
     pairs = []
     for n in CHAIRS:
         img0 = cv2.imread(str(SAMPLES / f"chairs-{n}-img0.png"), cv2.IMREAD_GRAYSCALE)

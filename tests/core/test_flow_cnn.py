@@ -22,6 +22,7 @@ from core.flow_cnn import (
     save_weights,
 )
 from tests.core.test_flow import shifted, textured
+from tests.samples import missing
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLES = ROOT.parent / "shared" / "flow-samples"
@@ -166,7 +167,7 @@ def test_shipped_still_frames_give_no_motion(shipped: CNNFlow) -> None:
 
 def test_shipped_chairs_epe_beats_zero_flow(shipped: CNNFlow) -> None:
     if not SAMPLES.is_dir():
-        pytest.skip(f"flow samples not found at {SAMPLES}")
+        missing(f"flow samples not found at {SAMPLES}")
     errors, zeros = [], []
     for n in CHAIRS:
         a = cv2.imread(str(SAMPLES / f"chairs-{n}-img0.png"), cv2.IMREAD_GRAYSCALE)
