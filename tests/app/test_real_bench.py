@@ -5,7 +5,6 @@ figure of the detector's quality is asserted here (issue 19's goals come later).
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import cv2
@@ -23,6 +22,7 @@ from app.lab.real_bench import (
     sheet_frames,
 )
 from sim.clips import ClipSpec, make_clip
+from tests.samples import missing
 
 # Two short clips of different sizes and rates (SOURCES.md): smoke at 256x256, 7 fps, and a
 # da Vinci at 1920x1080, 10 fps.
@@ -35,12 +35,9 @@ FIELDS = {"clip", "path", "fps", "width", "height", "frames", "duration_s", "fla
 
 @pytest.fixture(scope="module")
 def real_dir() -> Path:
-    missing = [c for c in REAL_CLIPS if not (SHARED_REAL / c).is_file()]
-    if missing:
-        message = f"real clips not found in {SHARED_REAL}: {', '.join(missing)}"
-        if os.environ.get("CLEARFIELD_REQUIRE_SAMPLES"):
-            pytest.fail(message + " (CLEARFIELD_REQUIRE_SAMPLES is set)")
-        pytest.skip(message)
+    absent = [c for c in REAL_CLIPS if not (SHARED_REAL / c).is_file()]
+    if absent:
+        missing(f"real clips not found in {SHARED_REAL}: {', '.join(absent)}")
     return SHARED_REAL
 
 

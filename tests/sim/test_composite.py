@@ -4,14 +4,13 @@ need nothing beside the project; one test runs on a real clip from ../shared/dat
 
 from __future__ import annotations
 
-import os
-
 import cv2
 import numpy as np
 import pytest
 
 from sim.appearance import tissue_colour
 from sim.composite import CompositeConfig, border_mask, composite_bleed, estimate_motion
+from tests.samples import missing
 
 SHAPE = (120, 160)
 FRAMES = 24
@@ -141,10 +140,7 @@ def test_on_a_real_clip(tmp_path):
 
     path = SHARED_REAL / REAL_CLIP
     if not path.is_file():
-        message = f"real clip not found: {path}"
-        if os.environ.get("CLEARFIELD_REQUIRE_SAMPLES"):
-            pytest.fail(message + " (CLEARFIELD_REQUIRE_SAMPLES is set)")
-        pytest.skip(message)
+        missing(f"real clip not found: {path}")
     composite, fps = composite_clip(path, frames=30)
     assert composite.frames.shape == (30, 256, 256, 3) and fps > 0
     assert not composite.masks[:composite.start_frame].any()
