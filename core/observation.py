@@ -43,12 +43,25 @@ class ObservationParams:
     # Whether PipelineConfig.min_texture's gate applies to learned evidence too (it reads
     # the texture as a feature of its own).
     texture_gate: bool = False
+    # No motion, no evidence of *flowing* blood: where the flow (relative to the tissue) is
+    # below still_px px/frame on the working grid, the likelihood ratio is at most
+    # still_ratio. 0 = off. The model, trained on the simulator alone, reads red, dark
+    # and saturated as blood even at zero flow (on a real clip whose flow the motion fit
+    # could not follow, q > 0.5 on 36 % of the pixels); the paper's own evidence is flow
+    # above gamma_o, and below it the paper's P(z=clear|b) / P(z=clear|not b) =
+    # 0.05 / 0.8 = 0.0625 (Sec. IV-A), the default cap. Measured: docs/results.md.
+    still_px: float = 0.0
+    still_ratio: float = 0.0625
 
     def __post_init__(self) -> None:
         if not 0.0 < self.evidence_power <= 4.0:
             raise ValueError(f"evidence_power must lie in (0, 4], got {self.evidence_power}")
         if not self.max_ratio >= 1.0:
             raise ValueError(f"max_ratio must be >= 1, got {self.max_ratio}")
+        if not (np.isfinite(self.still_px) and self.still_px >= 0.0):
+            raise ValueError(f"still_px must be a flow magnitude >= 0, got {self.still_px}")
+        if not 0.0 < self.still_ratio <= 1.0:
+            raise ValueError(f"still_ratio must lie in (0, 1], got {self.still_ratio}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -154,14 +167,19 @@ def blood_probability(feats: np.ndarray, model: ObservationModel) -> np.ndarray:
     return q.astype(np.float32).reshape(feats.shape[:-1])
 
 
-def likelihoods(q: np.ndarray, model: ObservationModel, params: ObservationParams
-                ) -> tuple[np.ndarray, np.ndarray]:
+def likelihoods(q: np.ndarray, model: ObservationModel, params: ObservationParams,
+                magnitude: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Soft evidence for core.hmm.update_soft from q = P(b | f).
+
+    Args:
+        magnitude: float (h, w) the flow's magnitude, px/frame, for the still gate
+            (`ObservationParams.still_px`); None: no gate.
 
     Returns:
         (like_blood, like_clear), float32 like q: P(f | b) and P(f | not b) up to a common
         factor, their ratio (q / pi) / ((1 - q) / (1 - pi)) tempered and clipped as the
-        module docstring says. like_clear is 1 wherever the ratio is applied.
+        module docstring says, and capped at still_ratio where the flow is still. like_clear
+        is 1 wherever the ratio is applied.
     """
     pi = model.class_prior
     q = np.clip(q.astype(np.float32, copy=False), 1e-6, 1.0 - 1e-6)
@@ -169,6 +187,10 @@ def likelihoods(q: np.ndarray, model: ObservationModel, params: ObservationParam
     if params.evidence_power != 1.0:
         ratio = ratio ** params.evidence_power
     ratio = np.clip(ratio, 1.0 / params.max_ratio, params.max_ratio).astype(np.float32)
+    if params.still_px > 0.0 and magnitude is not None:
+        if magnitude.shape != ratio.shape:
+            raise ValueError(f"magnitude {magnitude.shape} and q {ratio.shape} differ in shape")
+        np.minimum(ratio, params.still_ratio, out=ratio, where=magnitude < params.still_px)
     return ratio, np.ones_like(ratio)
 
 

@@ -300,7 +300,9 @@ class Pipeline:
         else:
             feats = features(flow, self._frames[-1], self._frames[-2], colour, texture)
             q = blood_probability(feats, self._observer)
-            evidence = likelihoods(q, self._observer, cfg.observation_params)
+            still = cfg.observation_params.still_px > 0.0
+            evidence = likelihoods(q, self._observer, cfg.observation_params,
+                                   flow_magnitude(flow) if still else None)
             z = q > 0.5
             tic = _lap(timings, "observation", tic)
         if cfg.min_texture > 0 and (self._observer is None

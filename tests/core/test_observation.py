@@ -144,3 +144,28 @@ def test_shipped_weights_load_and_give_a_known_output():
 # Still grey tissue and a moving red patch, through the shipped weights (retraining them
 # changes these figures: regenerate with blood_probability(features(*fixed_input()), ...)).
 SHIPPED_Q = [4.7982e-06, 0.999532]
+
+
+def test_the_still_gate_caps_the_evidence_where_nothing_moves():
+    """No motion, no evidence of flowing blood: below still_px the ratio is at most
+    still_ratio, whatever the colour says; above it the model's own ratio stands."""
+    from core.observation import ObservationModel, ObservationParams, likelihoods
+
+    f = 8
+    model = ObservationModel(mean=np.zeros(f, np.float32), std=np.ones(f, np.float32),
+                             w1=np.zeros((f, 2), np.float32), b1=np.zeros(2, np.float32),
+                             w2=np.zeros(2, np.float32), b2=0.0, class_prior=0.5)
+    q = np.full((2, 3), 0.99, np.float32)  # the model is sure: blood
+    magnitude = np.array([[0.0, 0.1, 0.19], [0.2, 0.5, 3.0]], np.float32)
+    off, _ = likelihoods(q, model, ObservationParams(), magnitude)
+    assert np.allclose(off, 99.0, rtol=1e-3)  # the gate is off by default
+    gated, clear = likelihoods(q, model, ObservationParams(still_px=0.2), magnitude)
+    assert np.allclose(gated[0], 0.0625) and np.allclose(gated[1], 99.0, rtol=1e-3)
+    assert np.all(clear == 1.0)
+    low = np.full((2, 3), 0.01, np.float32)  # evidence against blood is never raised
+    assert np.allclose(likelihoods(low, model, ObservationParams(still_px=0.2), magnitude)[0],
+                       1 / 99.0, rtol=1e-3)
+    with pytest.raises(ValueError, match="still_ratio"):
+        ObservationParams(still_ratio=0.0)
+    with pytest.raises(ValueError, match="still_px"):
+        ObservationParams(still_px=-1.0)
