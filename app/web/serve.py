@@ -78,6 +78,8 @@ def _cmd(args: argparse.Namespace) -> int:
     spec = SourceSpec(args.source, args.right, arm, args.loop, args.calibration,
                       args.arm_namespace, args.camera_namespace)
     spec.check()
+    from app.web.store import Store
+    Store(args.db).close()  # a bad --db fails here, in one line, before anything runs
     spec.probe()  # a source or calibration that cannot be used stops here, before the server
     trial = TrialRequest(scene=args.scene, injection=args.injection, seed=args.seed,
                          mode=args.mode, realtime=not args.headless)
@@ -90,8 +92,6 @@ def _cmd(args: argparse.Namespace) -> int:
                         show_3d_image=not args.no_3d_image,
                         deadman_s=None if args.no_deadman else
                         (args.deadman or (1.0 if arm == "ros" else None)))
-    from app.web.store import Store
-    Store(settings.db_path).close()  # a bad --db fails here, in one line, before anything runs
     return serve(settings)
 
 

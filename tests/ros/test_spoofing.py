@@ -126,8 +126,9 @@ def test_a_second_node_on_measured_cp_faults_the_arm_and_its_pose_is_never_kept(
     assert SIM in fault.callers and any(name in fault.callers for name in spoofer.names)
     assert SIM in str(error) and spoofer.named_in(str(error))
     assert latency_ms < 200  # its first message, or its connection before it
-    # The arm is disabled and still: every pose read was the arm's own.
-    assert poses and max(np.linalg.norm(p - tip) for p in poses) < 1e-4
+    # The arm is disabled and still: every pose read was the arm's own (there may be none:
+    # the spoofer's connection alone can fault the client before the first read).
+    assert max((np.linalg.norm(p - tip) for p in poses), default=0.0) < 1e-4
     for read in (arm.measured_cp, arm.measured_js, arm.setpoint_cp, arm.operating_state):
         with pytest.raises(CrtkUntrusted):
             read()
