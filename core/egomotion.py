@@ -45,6 +45,12 @@ class MotionParams:
     # moves a corner this far (a warp every frame would blur it by interpolation); a still
     # frame forgets what was pending, so that sporadic noise never adds up to a carry.
     carry_px: float = 0.5
+    # A view that jumps (a fit that is not reliable: a quick reposition, frames too far apart
+    # for the flow, as in clips of sampled stills) leaves the filter's state and the age map
+    # where they were, no longer on the tissue they described. True: forget them (the
+    # filter back to its prior, the ages to 0), so nothing is proposed on a stale region;
+    # False: hold them, as before.
+    forget_on_jump: bool = False
 
     def __post_init__(self) -> None:
         if self.stride_px < 1 or self.iterations < 0 or self.min_samples < 3:

@@ -347,6 +347,10 @@ class Pipeline:
             usable &= texture >= cfg.min_texture
         background = fit_background(flow, usable, cfg.motion)
         if not background.reliable:
+            if cfg.motion.forget_on_jump and self._filter.prob is not None:
+                self._filter.prob[...] = cfg.hmm.p_initial
+                self._age[...] = 0
+                self._pending = IDENTITY.copy()
             return np.zeros_like(flow), background, np.zeros(hidden.shape, bool)
         observed = ~hidden
         if not background.moving:

@@ -233,3 +233,37 @@ def test_a_grey_instrument_crossing_the_view_is_unobserved_not_blood():
     assert learned.mask[tissue & ~hidden].sum() < 150 and iou(learned.mask, masks[-1]) > 0.7
     # The path never runs over the instrument.
     assert not shaft[tuple(result.trajectory.T)].any()
+
+
+def test_a_view_that_jumps_forgets_the_state_when_told_to():
+    """MotionParams.forget_on_jump: after a frame the motion fit cannot follow, the filter
+    is back at its prior and no age is left; without it, the state is held as it was."""
+    import dataclasses
+
+    from core.egomotion import MotionParams
+    from core.pipeline import Pipeline, PipelineConfig
+
+    rng = np.random.default_rng(3)
+
+    def pink(seed_shape):  # textured tissue, saturated enough not to read as metal
+        grain = cv2.GaussianBlur(rng.normal(0, 1, seed_shape).astype(np.float32), (0, 0), 2)
+        grain /= grain.std()
+        bgr = np.stack([90 + 25 * grain, 80 + 25 * grain, 200 + 30 * grain], axis=-1)
+        return np.clip(bgr, 0, 255).astype(np.uint8)
+
+    tissue, elsewhere = pink((240, 320)), pink((240, 320))
+    for forget in (False, True):
+        config = dataclasses.replace(PipelineConfig(observation="threshold"),
+                                     motion=MotionParams(forget_on_jump=forget))
+        pipeline = Pipeline(config)
+        for k in range(12):  # a band whose texture runs 2 px a frame: something to believe
+            frame = tissue.copy()
+            frame[100:140] = np.roll(elsewhere[100:140], 2 * k, axis=1)
+            before = pipeline.step(frame)
+        assert before.probability.max() > 0.5
+        jumped = pipeline.step(elsewhere)
+        assert jumped.background is not None and not jumped.background.reliable
+        if forget:
+            assert np.allclose(jumped.probability, config.hmm.p_initial)
+        else:
+            assert np.array_equal(jumped.probability, before.probability)
