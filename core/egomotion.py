@@ -46,12 +46,15 @@ class MotionParams:
     # frame forgets what was pending, so that sporadic noise never adds up to a carry.
     carry_px: float = 0.5
     # A view that jumps (a fit that is not reliable: a quick reposition, frames too far apart
-    # for the flow, as in clips of sampled stills) leaves the filter's state and the age map
-    # where they were, no longer on the tissue they described. True: forget them (the
-    # filter back to its prior, the ages to 0), so nothing is proposed on a stale region;
-    # False: hold them, as before (a DeSmoke-LAP clip of sampled stills kept 20 % of its
-    # view flagged on a region held from frames long gone; forgotten, 0.8 %).
-    forget_on_jump: bool = True
+    # for the flow, as in clips of sampled stills, a white-out) leaves the filter's state
+    # and the age map on tissue they no longer describe. After this many unreliable frames
+    # in a row they are forgotten (the filter back to its prior, the ages to 0), so nothing
+    # is proposed on a stale region; fewer are held through (an instrument or a jet crossing
+    # the view: the sim's suction-irrigator scene has runs of 1-2, and forgetting at once
+    # costs it 0.91 -> 0.34 IoU). A DeSmoke-LAP clip of sampled stills kept 20 % of its view
+    # flagged on a region held from frames long gone; with 3, 4.3 % (at once: 0.9 %), and
+    # every simulated scene as before. 0 = hold for ever.
+    forget_after: int = 3
 
     def __post_init__(self) -> None:
         if self.stride_px < 1 or self.iterations < 0 or self.min_samples < 3:
@@ -60,6 +63,9 @@ class MotionParams:
         for name in ("scale_px", "tukey_c", "inlier_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not (isinstance(self.forget_after, int) and self.forget_after >= 0):
+            raise ValueError(f"forget_after must be a whole number of frames >= 0, got "
+                             f"{self.forget_after!r}")
         if not 0.0 <= self.min_inliers <= 1.0 or self.still_px < 0 or self.carry_px < 0:
             raise ValueError(f"min_inliers must lie in [0, 1] and still_px be >= 0, got "
                              f"{self.min_inliers}, {self.still_px}")

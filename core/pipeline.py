@@ -218,6 +218,7 @@ class Pipeline:
         self._age: np.ndarray | None = None
         self._hidden_before: np.ndarray | None = None
         self._pending = IDENTITY.copy()  # tissue motion the state has not been carried by
+        self._jumped = 0  # unreliable motion fits in a row (MotionParams.forget_after)
         self._input_shape: tuple[int, int] | None = None
         self._work_shape: tuple[int, int] | None = None
 
@@ -347,11 +348,14 @@ class Pipeline:
             usable &= texture >= cfg.min_texture
         background = fit_background(flow, usable, cfg.motion)
         if not background.reliable:
-            if cfg.motion.forget_on_jump and self._filter.prob is not None:
+            self._jumped += 1
+            if cfg.motion.forget_after and self._jumped >= cfg.motion.forget_after \
+                    and self._filter.prob is not None:
                 self._filter.prob[...] = cfg.hmm.p_initial
                 self._age[...] = 0
                 self._pending = IDENTITY.copy()
             return np.zeros_like(flow), background, np.zeros(hidden.shape, bool)
+        self._jumped = 0
         observed = ~hidden
         if not background.moving:
             self._pending = IDENTITY.copy()

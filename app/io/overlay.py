@@ -25,7 +25,8 @@ def draw_overlay(frame: np.ndarray, result: FrameResult, *, age: bool = True,
     the region's outline in white, the trajectory in blue from the start point (green)
     to the end point (yellow, the oldest blood, near the source); what the detector did
     not observe (instruments found in the image) outlined in light blue. The status line
-    says when the scope moves, or when the view jumped and the state was forgotten.
+    says when the scope moves, or when the view jumped (detection holds, and after a few
+    such frames in a row forgets).
     """
     out = frame.copy()
     h, w = frame.shape[:2]
@@ -59,7 +60,7 @@ def draw_overlay(frame: np.ndarray, result: FrameResult, *, age: bool = True,
             cv2.circle(out, (pixel[1], pixel[0]), 2 * thick, colour, -1, cv2.LINE_AA)
     status = "READY" if result.ready else ("tracking" if result.mask.any() else "searching")
     view = result.background
-    motion = "" if view is None else "  view jumped: state forgotten" if not view.reliable else \
+    motion = "" if view is None else "  view jumped" if not view.reliable else \
         "  scope moving" if view.moving and view.shift_px > 0.1 else ""
     text = f"{label}  {status}  path {len(result.trajectory)} waypoints{motion}".strip()
     scale = max(0.4, min(h, w) / 800)

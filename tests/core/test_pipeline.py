@@ -235,9 +235,10 @@ def test_a_grey_instrument_crossing_the_view_is_unobserved_not_blood():
     assert not shaft[tuple(result.trajectory.T)].any()
 
 
-def test_a_view_that_jumps_forgets_the_state_when_told_to():
-    """MotionParams.forget_on_jump: after a frame the motion fit cannot follow, the filter
-    is back at its prior and no age is left; without it, the state is held as it was."""
+def test_a_view_that_keeps_jumping_forgets_the_state():
+    """MotionParams.forget_after: after that many frames in a row the motion fit cannot
+    follow, the filter is back at its prior and no age is left; before, or with 0, the
+    state is held as it was."""
     import dataclasses
 
     from core.egomotion import MotionParams
@@ -252,17 +253,20 @@ def test_a_view_that_jumps_forgets_the_state_when_told_to():
         return np.clip(bgr, 0, 255).astype(np.uint8)
 
     tissue, elsewhere = pink((240, 320)), pink((240, 320))
-    for forget in (False, True):
+    for forget in (0, 3):
         config = dataclasses.replace(PipelineConfig(observation="threshold"),
-                                     motion=MotionParams(forget_on_jump=forget))
+                                     motion=MotionParams(forget_after=forget))
         pipeline = Pipeline(config)
         for k in range(12):  # a band whose texture runs 2 px a frame: something to believe
             frame = tissue.copy()
             frame[100:140] = np.roll(elsewhere[100:140], 2 * k, axis=1)
             before = pipeline.step(frame)
         assert before.probability.max() > 0.5
-        jumped = pipeline.step(elsewhere)
-        assert jumped.background is not None and not jumped.background.reliable
+        for k in range(3):  # the view jumps three frames running
+            jumped = pipeline.step(elsewhere if k % 2 == 0 else tissue)
+            assert jumped.background is not None and not jumped.background.reliable
+            if k < 2:  # an instrument crossing the view, or a jet: held through
+                assert np.array_equal(jumped.probability, before.probability)
         if forget:
             assert np.allclose(jumped.probability, config.hmm.p_initial)
         else:
