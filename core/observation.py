@@ -49,8 +49,9 @@ class ObservationParams:
     # and saturated as blood even at zero flow (on a real clip whose flow the motion fit
     # could not follow, q > 0.5 on 36 % of the pixels); the paper's own evidence is flow
     # above gamma_o, and below it the paper's P(z=clear|b) / P(z=clear|not b) =
-    # 0.05 / 0.8 = 0.0625 (Sec. IV-A), the default cap. Off by default: measured (with
-    # forget_after, mean share flagged on real clips without flowing blood, off -> 0.2 px):
+    # 0.05 / 0.8 = 0.0625 (Sec. IV-A), the default cap. Off by default: measured (the state
+    # forgotten at each jump; mean share flagged on real clips without flowing blood, off ->
+    # 0.2 px):
     # endonerf 28.4 -> 9.2 %, the 2 Hz suturing stills 22.8 -> 15.8 %; the simulator's
     # still scenes 0.879 -> 0.870 mean IoU, motion scenes 0.922 -> 0.916; but the
     # procedural clips 0.667 -> 0.611 (0.648 at 0.1 px), below issue 19's "no worse"
