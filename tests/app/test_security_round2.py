@@ -31,6 +31,7 @@ from app.web.users import (
     session_cookie,
 )
 from tests.app.conftest import AUTH, TOKEN, LiveServer, wait_for
+from tests.fixtures.dashboard import LiveDashboard as Dashboard
 
 TRIAL = {"scene": "cavity", "injection": "top-left", "seed": 1, "mode": "paper",
          "realtime": True}
@@ -188,39 +189,6 @@ def test_heartbeats_count_only_answering_surgeons_with_valid_credentials():
     assert 0.0 <= beats.age_s() < 0.05
     time.sleep(0.2)
     assert 0.2 <= beats.age_s() < 0.3
-
-
-class Dashboard(threading.Thread):
-    """A dashboard's live channel: "alive" four times a second, and (unless deaf) an "ack"
-    for each frame."""
-
-    def __init__(self, url: str, cookie: str, ack: bool = True) -> None:
-        super().__init__(daemon=True)
-        self.ws = connect(url.replace("http://", "ws://") + "/api/live", open_timeout=10,
-                          additional_headers={"Origin": url, "Cookie": f"{COOKIE}={cookie}"})
-        self.ack, self.running = ack, True
-        self.start()
-        threading.Thread(target=self._beat, daemon=True).start()
-
-    def _beat(self) -> None:
-        while self.running:
-            try:
-                self.ws.send("alive")
-            except Exception:  # noqa: BLE001 - closed
-                return
-            time.sleep(0.25)
-
-    def run(self) -> None:
-        while self.running:
-            try:
-                if not isinstance(self.ws.recv(), str) and self.ack:
-                    self.ws.send("ack")
-            except Exception:  # noqa: BLE001 - closed
-                return
-
-    def close(self) -> None:
-        self.running = False
-        self.ws.close()
 
 
 def _execute(api: httpx.Client) -> tuple[str, float]:

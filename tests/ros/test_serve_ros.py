@@ -115,40 +115,12 @@ def _story(events: list[dict]) -> str:
                      f"{json.dumps(e['detail'])[:160]}" for e in events[-40:])
 
 
-class Dashboard:
-    """A dashboard's live channel, answering the dead-man four times a second."""
+def operator_dashboard(url: str):
+    """A dashboard's live channel under the operator's cookie, answering the dead-man."""
+    from tests.fixtures.dashboard import LiveDashboard
 
-    def __init__(self, url: str) -> None:
-        import threading
-
-        from websockets.sync.client import connect
-
-        cookie = httpx.post(f"{url}/api/session", headers=AUTH).cookies["clearfield_session"]
-        self.ws = connect(url.replace("http://", "ws://") + "/api/live", additional_headers={
-            "Cookie": f"clearfield_session={cookie}", "Origin": url})
-        self.running = True
-        threading.Thread(target=self._beat, daemon=True).start()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _beat(self) -> None:
-        while self.running:
-            try:
-                self.ws.send("alive")
-            except Exception:  # noqa: BLE001 - closed
-                return
-            time.sleep(0.25)
-
-    def _read(self) -> None:
-        while self.running:
-            try:
-                if not isinstance(self.ws.recv(), str):
-                    self.ws.send("ack")
-            except Exception:  # noqa: BLE001 - closed
-                return
-
-    def close(self) -> None:
-        self.running = False
-        self.ws.close()
+    cookie = httpx.post(f"{url}/api/session", headers=AUTH).cookies["clearfield_session"]
+    return LiveDashboard(url, cookie)
 
 
 class Setup:
@@ -176,7 +148,7 @@ class Setup:
             self.serve = Serve(roscore, tmp_path, "--arm", "ros", "--calibration",
                                str(self.sim.registration), "--mode", "closed-loop", *serve_args)
             self.api = httpx.Client(base_url=self.serve.url, headers=AUTH, timeout=10)
-            self.dashboard = Dashboard(self.serve.url)
+            self.dashboard = operator_dashboard(self.serve.url)
         except BaseException:
             self.close()  # a set-up that fails leaves no simulator running behind it
             raise
