@@ -175,3 +175,23 @@ def test_sheet_frames_spread():
     assert sheet_frames(250, 8) == [15, 46, 78, 109, 140, 171, 203, 234]
     assert sheet_frames(3, 8) == [0, 1, 2]
     assert sheet_frames(20, 6) == sorted(set(sheet_frames(20, 6)))
+
+
+def test_real_clip_with_a_composite_bleed(real_dir, tmp_path, capsys):
+    """`bench real --composite`: the composite's figures beside the clip's, in the JSON and
+    in the table's last two columns, each consistent with its per-frame record."""
+    clip = "lap_smoke_nobleed_desmoke-lap_input9.avi"
+    out = tmp_path / "real.json"
+    code, text, err = run(["bench", "real", real_dir, f"--clips={clip}", "--frames", 8,
+                           "--composite", "--no-sheets", "--json", out], capsys)
+    assert code == 0, err
+    row = json.loads(out.read_text())["rows"][0]
+    ious = row["per_frame"]["composite_iou"]
+    assert len(ious) == row["composite_frames"] > row["composite_start_frame"] >= 0
+    assert all(0.0 <= v <= 1.0 for v in ious)
+    assert row["composite_iou"] == pytest.approx(np.mean(ious), abs=1e-6)
+    assert 0.0 <= row["composite_outside"] <= 1.0 and 0.0 < row["composite_truth"] < 1.0
+    line = next(ln for ln in text.splitlines() if ln.startswith(f"| {clip} |"))
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[-2:] == [f"{row['composite_iou']:.3f}", f"{100 * row['composite_outside']:.1f}"]
+    assert "composite IoU" in text.splitlines()[1]
