@@ -22,7 +22,7 @@ from app.web.frames import FrameHub
 from app.web.guard import Guard
 from app.web.settings import Settings
 from app.web.store import Store
-from app.web.streams import Streams
+from app.web.streams import TOTAL, Streams
 from app.web.supervisor import TRIAL_SCENES, Supervisor
 from app.web.users import Credentials
 from core.autonomy import MODES
@@ -71,7 +71,7 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
     # Streams (live channels, MJPEG feeds, 3D views) hold at most half the connections the
     # server takes: whatever is open, an abort finds a connection (app.web.connections).
     from app.web.connections import connection_cap
-    streams = Streams(total=min(Streams().total, max(2, connection_cap()[0] // 2)))
+    streams = Streams(total=min(TOTAL, max(2, connection_cap()[0] // 2)))
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

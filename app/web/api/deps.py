@@ -12,8 +12,8 @@ from app.web.settings import Settings
 from app.web.supervisor import Supervisor
 from app.web.users import Credentials, Grant
 
-__all__ = ["COOKIE", "Actor", "Decider", "Reader", "ReaderGrant", "ReaderName", "SettingsDep",
-           "SupervisorDep", "Writer", "WriterGrant", "check_websocket", "websocket_grant"]
+__all__ = ["COOKIE", "Decider", "Reader", "ReaderGrant", "ReaderName", "SettingsDep",
+           "SupervisorDep", "WriterGrant", "websocket_grant"]
 
 
 def get_settings(request: Request) -> Settings:
@@ -52,12 +52,6 @@ def writer_grant(request: Request) -> Grant:
     if grant is None:
         raise _refuse(missing=False)
     return grant
-
-
-def require_writer(request: Request) -> str:
-    """A token, as a bearer header only; its name (any role: an observer may open a
-    session cookie with it)."""
-    return writer_grant(request).name
 
 
 def require_decider(request: Request) -> str:
@@ -106,16 +100,9 @@ def websocket_grant(websocket: WebSocket) -> Grant | None:
     return grant or None
 
 
-def check_websocket(websocket: WebSocket) -> int | None:
-    """The close code for a handshake to refuse, or None to accept."""
-    return None if websocket_grant(websocket) else status.WS_1008_POLICY_VIOLATION
-
-
 SupervisorDep = Annotated[Supervisor, Depends(get_supervisor)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 Reader = Depends(require_reader)
-Writer = Depends(require_writer)
-Actor = Annotated[str, Depends(require_writer)]  # who asked: their credential's name
 Decider = Annotated[str, Depends(require_decider)]  # who decided: a surgeon's name
 ReaderName = Annotated[str, Depends(require_reader)]
 ReaderGrant = Annotated[Grant, Depends(require_reader_grant)]
