@@ -54,8 +54,11 @@ def test_the_engine_frees_each_replaced_trial(tmp_path):
             row = engine.trial_status(old)
             assert row["status"] == "aborted" and row["error"] == f"replaced by trial {new}"
         assert engine.trial_status(ids[-1])["status"] == "running"
-        slope, _ = statistics.linear_regression(range(TRIALS - WARM_UP),
-                                                memory_mb[WARM_UP:])
+        # The median step, not a fitted line: one trial's transient (seen on CI: 226, 196,
+        # 242 MB in a row, then flat) tilts a line over five points past the bound; a leak
+        # grows every step (14.7 MB a trial before the fix).
+        after = memory_mb[WARM_UP:]
+        slope = statistics.median(b - a for a, b in zip(after, after[1:], strict=False))
         assert slope <= BOUND_MB_PER_TRIAL, (
             f"the engine grows {slope:.1f} MB a trial (bound {BOUND_MB_PER_TRIAL:g} MB); its "
             "RSS 2 s into each trial, MB: " + ", ".join(f"{m:.0f}" for m in memory_mb))
