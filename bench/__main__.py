@@ -23,6 +23,9 @@ sweep  - bench suction --trials 10 on the sweep machinery (Ray), 1 worker then 2
 real   - the default detector and an advisory session over the real clips in
          ../shared/data/real/ (skipped without them): share of the frame flagged, frames
          with a path ready, proposals and the time to the first; contact sheets.
+loco   - the observation model trained with the real clips' composites and their frames
+         without flowing blood, one model per clip left out, scored on it (skipped
+         without the clips).
 suction_diagnosis - paper-mode trials with one change at a time (not part of all).
 Results also go to bench-out/<name>.json.
 """
@@ -39,6 +42,7 @@ from bench import (
     detect,
     faults,
     flow_epe,
+    loco,
     real,
     serve,
     sim,
@@ -56,7 +60,8 @@ def main() -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("which", nargs="?", default="all",
                         choices=("speed", "sim", "detect", "ablation", "flow_epe", "suction",
-                                 "serve", "faults", "soak", "sweep", "real", "suction_diagnosis",
+                                 "serve", "faults", "soak", "sweep", "real", "loco",
+                                 "suction_diagnosis",
                                  "all"))
     parser.add_argument("--out", type=Path, default=Path("bench-out"))
     args = parser.parse_args()
@@ -65,7 +70,7 @@ def main() -> int:
     for name, module in (("speed", speed), ("sim", sim), ("detect", detect),
                          ("ablation", ablation), ("flow_epe", flow_epe), ("suction", suction),
                          ("serve", serve), ("faults", faults), ("soak", soak),
-                         ("sweep", sweep), ("real", real)):
+                         ("sweep", sweep), ("real", real), ("loco", loco)):
         if args.which in (name, "all"):
             results = module.run(args.out)
             (args.out / f"{name}.json").write_text(json.dumps(results, indent=1))

@@ -4,7 +4,9 @@ The paper reads blood as whatever moves; when the endoscope pans, rolls or zooms
 moves. `fit_background` fits one affine model of the image motion, x_t = M x_t-1, to the
 flow of the pixels that are not blood (a robust, iteratively reweighted least-squares fit on a
 grid of samples: Tukey's biweight on the residual, started from the median shift), so that
-`residual_flow` = flow - (M x - x) is the blood's motion relative to the tissue it runs over.
+`residual_flow` = flow - (M x - x) is the blood's motion relative to the tissue it runs over;
+`local_residual` then takes out what one affine model leaves of the tissue's own motion
+(parallax, deformation): the residual's local mean over the pixels the fit could use.
 A fit that explains too few samples (a quick reposition the flow could not follow, a view
 filled by an instrument) is not `reliable`: the caller should hold rather than guess.
 `warp_map` carries a per-pixel state (the HMM's posterior, the age map) with the tissue under
@@ -20,7 +22,7 @@ import cv2
 import numpy as np
 
 __all__ = ["IDENTITY", "Background", "MotionParams", "background_flow", "compose",
-           "corner_shift", "fit_background", "residual_flow", "warp_map"]
+           "corner_shift", "fit_background", "local_residual", "residual_flow", "warp_map"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,17 @@ class MotionParams:
     # flagged on a region held from frames long gone; with 3, 4.3 % (at once: 0.9 %), and
     # every simulated scene as before. 0 = hold for ever.
     forget_after: int = 3
+    # One affine model cannot hold where organs at different depths move differently
+    # (parallax) or deform: while the view moves, the residual's own local mean over the
+    # pixels the fit could use (believed clear, textured, not hidden) is taken out too, in a
+    # box local_px working pixels wide (`local_residual`). A stream's banks are clear, so
+    # it keeps its motion; a sheet of blood wider than the box loses some at its middle,
+    # which the filter's state, excluding it from the fit, protects once it is confirmed.
+    # Measured with the issue 13 weights (docs/results.md, issue 19): the share flagged on
+    # real clips without blood, endonerf 28.4 -> 22.5 %, the 2 Hz suturing stills 22.5 ->
+    # 13.2 %; the simulator's still scenes 0.879 (unchanged), motion scenes 0.922 -> 0.914,
+    # the procedural clips 0.711 (unchanged). 0 = off.
+    local_px: int = 15
 
     def __post_init__(self) -> None:
         if self.stride_px < 1 or self.iterations < 0 or self.min_samples < 3:
@@ -66,6 +79,9 @@ class MotionParams:
         if not (isinstance(self.forget_after, int) and self.forget_after >= 0):
             raise ValueError(f"forget_after must be a whole number of frames >= 0, got "
                              f"{self.forget_after!r}")
+        if not (isinstance(self.local_px, int) and (self.local_px == 0 or self.local_px >= 3)):
+            raise ValueError(f"local_px must be 0 (off) or a box of at least 3 working pixels, "
+                             f"got {self.local_px!r}")
         if not 0.0 <= self.min_inliers <= 1.0 or self.still_px < 0 or self.carry_px < 0:
             raise ValueError(f"min_inliers must lie in [0, 1] and still_px be >= 0, got "
                              f"{self.min_inliers}, {self.still_px}")
@@ -205,6 +221,38 @@ def residual_flow(flow: np.ndarray, background: Background) -> np.ndarray:
         return flow
     return cv2.subtract(flow.astype(np.float32, copy=False),
                         background_flow(background.M, flow.shape[:2]))
+
+
+_LOCAL_SHARE = 0.15  # a box this much usable gives its own mean; less, the wider box's
+_WIDER = 3  # the wider box, this many times local_px
+_WIDER_SHARE = 0.05  # ... and under this share even there, nothing is taken out
+
+
+def local_residual(flow: np.ndarray, usable: np.ndarray, box_px: int) -> np.ndarray:
+    """The flow minus its local mean over the usable pixels, float32 (h, w, 2).
+
+    The mean is a normalised convolution: the box sum of the usable pixels' flow over the box
+    sum of usable pixels, box_px wide, reflected at the borders. Where under 15 % of the box
+    is usable (inside a wide region of blood, beside a large instrument), the mean over a box
+    three times as wide is used, and where even that holds under 5 %, the flow is left as is.
+
+    Args:
+        flow: float32 (h, w, 2), relative to the fitted background (`residual_flow`).
+        usable: bool (h, w) pixels that show tissue (the fit's samples).
+        box_px: the box's width, working pixels (MotionParams.local_px).
+    """
+    if flow.shape[:2] != usable.shape:
+        raise ValueError(f"flow {flow.shape} and usable {usable.shape} differ in size")
+    flow = flow.astype(np.float32, copy=False)
+    weight = usable.astype(np.float32)
+    weighted = flow * weight[..., None]
+    mean = np.zeros_like(flow)
+    for size, share in ((box_px * _WIDER, _WIDER_SHARE), (box_px, _LOCAL_SHARE)):
+        count = cv2.blur(weight, (size, size), borderType=cv2.BORDER_REFLECT)
+        total = cv2.blur(weighted, (size, size), borderType=cv2.BORDER_REFLECT)
+        enough = count >= share
+        mean[enough] = total[enough] / count[enough, None]
+    return cv2.subtract(flow, mean)
 
 
 def warp_map(values: np.ndarray, M: np.ndarray, fill: float,

@@ -23,6 +23,7 @@ from core.egomotion import (
     compose,
     corner_shift,
     fit_background,
+    local_residual,
     residual_flow,
     warp_map,
 )
@@ -361,6 +362,8 @@ class Pipeline:
             self._pending = IDENTITY.copy()
             return flow, background, observed
         flow = residual_flow(flow, background)
+        if cfg.motion.local_px:
+            flow = local_residual(flow, usable, cfg.motion.local_px)
         # The state lags the tissue by the motion not yet carried (under carry_px).
         self._pending = compose(background.M, self._pending)
         if corner_shift(self._pending, hidden.shape) > cfg.motion.carry_px:

@@ -50,6 +50,8 @@ class CompositeConfig:
             (over the first frames) or too dark to show blood (in any frame).
         instruments: hide blood under large unsaturated (grey, metal) regions of each frame.
         noise_sigma: sensor noise (grey levels) added where blood is drawn.
+        flowing_px: blood whose own image motion exceeds this (px/frame, in the clip's
+            frames) is `Composite.flowing`; sim.scope's MovingScope.flowing_px.
     """
 
     start_fraction: float = 0.1
@@ -63,6 +65,7 @@ class CompositeConfig:
     dark_level: int = 24
     instruments: bool = True
     noise_sigma: float = 1.5
+    flowing_px: float = 0.05
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.start_fraction < 1.0:
@@ -319,7 +322,7 @@ def composite_bleed(frames: Sequence[np.ndarray], seed: int = 0, fps: float = 30
         vel_rc = momentum / np.maximum(depth, BLOOD_EPS_MM)[..., None] * np.float32(
             dt_s / mm_per_px)
         zoom = float(np.sqrt(abs(np.linalg.det(camera[t][:, :2]))))
-        moving = present & (np.hypot(vel_rc[..., 0], vel_rc[..., 1]) * zoom > 0.05)
+        moving = present & (np.hypot(vel_rc[..., 0], vel_rc[..., 1]) * zoom > config.flowing_px)
         surface = advect_texture(surface_tex, base_y * np.float32(tex_per_px),
                                  base_x * np.float32(tex_per_px),
                                  vel_rc * np.float32(tex_per_px), t, feature_px=1.5)

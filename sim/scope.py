@@ -291,6 +291,10 @@ class MovingScope:
         scene: the field to look at in place of the motion scene's `base` (a Scene of
             sim.scenes with a look of its own, for training data).
 
+    Attributes:
+        flowing_px: blood whose own image motion exceeds this many px/frame (at the output
+            size) is in MotionFrame.flowing; 0.05 unless a caller (training data) sets it.
+
     Raises:
         ValueError: for an unknown name (the message lists MOTION_SCENES) or a size < 64.
 
@@ -311,6 +315,7 @@ class MovingScope:
         scene = dataclasses.replace(look, lighting=dataclasses.replace(
             look.lighting, falloff=1e6, noise_sigma=0.0))
         self.seed, self.width, self.height, self.fps = seed, width, height, fps
+        self.flowing_px = 0.05
         self.lighting = look.lighting
         self.big_size = _big_size(scene.size_mm, width, height)
         self.field = SurgicalField(scene, seed=seed, width=self.big_size[0],
@@ -357,7 +362,8 @@ class MovingScope:
         warped = cv2.warpAffine(big.image, out_from_big, size, flags=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_REFLECT_101)
         # Both masks in one warp: bit 0 blood, bit 1 blood that moves.
-        moving = np.hypot(big.flow_px[..., 0], big.flow_px[..., 1]) > 0.05 * self.big_per_out
+        moving = np.hypot(big.flow_px[..., 0], big.flow_px[..., 1]) \
+            > self.flowing_px * self.big_per_out
         masks = cv2.warpAffine(big.mask.view(np.uint8) | ((big.mask & moving).view(np.uint8) << 1),
                                out_from_big, size, flags=cv2.INTER_NEAREST, borderValue=0)
         mask, flowing = (masks & 1) > 0, (masks & 2) > 0

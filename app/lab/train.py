@@ -185,10 +185,15 @@ def _cmd_observation(args: argparse.Namespace) -> int:
         "clearfield train observation " + shlex.join(
             [f"--seed={args.seed}", f"--sequences={args.sequences}", f"--frames={args.frames}",
              f"--out={args.out}"] + (["--no-colour"] if args.no_colour else []))
+    from app.lab.real_bench import find_clips
+
+    real = find_clips(args.real) if args.real else []
+    negatives = [Path(n) for n in args.negative]
     meta = train_observation(args.out, seed=args.seed, sequences=args.sequences,
                              frames=args.frames, iterations=args.iterations,
                              hidden=args.hidden, width=args.width, height=args.height,
-                             command=command, commit=_commit(), colour=not args.no_colour)
+                             command=command, commit=_commit(), colour=not args.no_colour,
+                             real=real, negatives=negatives, hold_out=args.hold_out)
     val = meta["validation"]
     print(f"{meta['training_samples']} pixels, {meta['iterations']} steps in "
           f"{meta['seconds']:.0f} s; validation cross-entropy {val['cross_entropy']:.4f}, "
@@ -211,6 +216,14 @@ def _add_observation(models) -> None:
     p.add_argument("--height", type=int, default=480, help="simulated frame height, px")
     p.add_argument("--no-colour", action="store_true",
                    help="leave the colour features out (their weights held at zero)")
+    p.add_argument("--real", type=Path, nargs="+", metavar="CLIP|DIR",
+                   help="real clips (or folders of them) to learn from too: a simulated bleed "
+                        "composited on each, with exact truth")
+    p.add_argument("--negative", action="append", default=[], metavar="CLIP",
+                   help="a --real clip without flowing blood: every pixel of its frames a "
+                        "true negative (repeatable; a file name or path)")
+    p.add_argument("--hold-out", metavar="CLIP",
+                   help="leave this --real clip (file name) out, to judge on it")
     p.add_argument("--out", type=Path, default=SHIPPED_OBSERVATION,
                    help=f"weights file (default: the shipped {SHIPPED_OBSERVATION.name})")
     p.set_defaults(func=_cmd_observation)

@@ -1,4 +1,5 @@
-"""`clearfield train observation`: fit core.observation's perceptron on simulated sequences.
+"""`clearfield train observation`: fit core.observation's perceptron on simulated sequences
+and, with --real, on real footage.
 
 The sequences are never the benchmark's: the `cavity` scene (none of the detection scenes),
 each at one of its four injection points, with a look drawn from its seed so the model
@@ -19,15 +20,20 @@ working resolution. Blood that lies still, as a colour segmenter would find it, 
 paper's target (Sec. III-A), and the planner's age map assumes it is not detected.
 Every blood pixel and a quarter of the others are kept, then at most `max_samples` of
 them drawn uniformly (the blood fraction is unchanged). The last sequence of the run is
-held out for validation. Full-batch Adam on the cross-entropy in numpy (deterministic for
-a seed), then the weights and a JSON record of how they were made. With `colour=False`
-the colour features (COLOUR_FEATURES) are not used: their weights are held at zero.
+held out for validation. Real clips (`real`, `collect_real`) add a simulated bleed
+composited on each with its exact truth and, for those without flowing blood, every pixel of
+their frames as a negative, a fixed number of pixels a clip. Full-batch Adam on the
+cross-entropy (torch on the CPU, deterministic for a seed on one machine), then the weights
+and a JSON record of how they were made. With `colour=False` the colour features
+(COLOUR_FEATURES) are not used: their weights are held at zero.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+import zlib
+from collections.abc import Iterable, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -39,7 +45,7 @@ from core import Pipeline, PipelineConfig
 from core.flow import texture_strength
 from core.observation import FEATURE_NAMES, ObservationModel, features, save_model
 
-__all__ = ["COLOUR_FEATURES", "collect", "fit", "train_observation"]
+__all__ = ["COLOUR_FEATURES", "collect", "collect_real", "fit", "train_observation"]
 
 COLOUR_FEATURES = ("red_ratio", "saturation", "brightness")
 _SCOPES = ("still", "still", "pan", "roll-zoom", "respiration", "drift", "reposition")
@@ -77,6 +83,9 @@ def _motion(rng: np.random.Generator):
 
 
 MOVING_PX = 0.05  # blood image motion, px/frame at the input size, that counts as flowing
+REAL_VARIANTS = (11, 12)  # the composites' bleeds for training: clip_seed + 100 x variant
+REAL_SAMPLES = 12_000  # pixels drawn per real clip (a sixth of the simulated ones in all)
+NEGATIVE_FRAMES = 400  # frames read of a clip without flowing blood
 
 
 def _still_pool(field, rng: np.random.Generator) -> None:
@@ -110,88 +119,130 @@ def _sequence(seq_seed: int, width: int, height: int, still_pool: bool):
     return scope, motion
 
 
+def _pipeline_features(frames: Iterable[tuple[np.ndarray, np.ndarray | None]],
+                       rng: np.random.Generator, keep_negative: float,
+                       on_frame=None) -> tuple[np.ndarray, np.ndarray]:
+    """(features (n, F), labels bool (n,)) of a sequence of (BGR frame, flowing mask or None
+    for no blood at all), through the default Pipeline with the threshold evidence, as the
+    module docstring says; every blood pixel and `keep_negative` of the others kept."""
+    config = dataclasses.replace(PipelineConfig(), observation="threshold")
+    pipeline, grey_before, xs, ys = None, None, [], []
+    for t, (image, flowing) in enumerate(frames):
+        if pipeline is None:
+            pipeline = Pipeline(config)
+            h, w = config.working_shape(image.shape[:2])
+        result = pipeline.step(image)
+        # As Pipeline.step: the colour down to the working size, then grey.
+        colour = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        grey = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
+        if result.flow is not None and grey_before is not None:
+            feats = features(result.flow, grey, grey_before, colour, texture_strength(grey))
+            label = np.zeros((h, w), bool) if flowing is None else cv2.resize(
+                flowing.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.5
+            keep = ~result.hidden & (label | (rng.random(label.shape) < keep_negative))
+            xs.append(feats[keep])
+            ys.append(label[keep])
+        grey_before = grey
+        if on_frame:
+            on_frame(t)
+    if not xs:
+        return np.zeros((0, len(FEATURE_NAMES)), np.float32), np.zeros(0, bool)
+    return np.concatenate(xs), np.concatenate(ys)
+
+
 def collect(seed: int, sequences: int, frames: int, width: int = 640, height: int = 480,
             on_frame=None) -> list[tuple[np.ndarray, np.ndarray]]:
     """(features (n, F), labels bool (n,)) per sequence, as the module docstring says."""
-    config = dataclasses.replace(PipelineConfig(), observation="threshold")
-    h, w = config.working_shape((height, width))
     out = []
     for i in range(sequences):
         seq_seed = 5000 + 100 * seed + i
         rng = np.random.default_rng([seq_seed, 5])
         scope, _ = _sequence(seq_seed, width, height, still_pool=i % 3 == 1)
-        pipeline = Pipeline(config)
-        grey_before, xs, ys = None, [], []
-        for t in range(frames):
-            frame = scope.next_frame()
-            result = pipeline.step(frame.image)
-            # As Pipeline.step: the colour down to the working size, then grey.
-            colour = cv2.resize(frame.image, (w, h), interpolation=cv2.INTER_AREA)
-            grey = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
-            if result.flow is not None and grey_before is not None:
-                feats = features(result.flow, grey, grey_before, colour, texture_strength(grey))
-                label = cv2.resize(frame.flowing.astype(np.float32), (w, h),
-                                   interpolation=cv2.INTER_AREA) > 0.5
-                keep = ~result.hidden & (label | (rng.random(label.shape) < 0.25))
-                xs.append(feats[keep])
-                ys.append(label[keep])
-            grey_before = grey
-            if on_frame:
-                on_frame(t)
-        out.append((np.concatenate(xs), np.concatenate(ys)))
+
+        def shown(scope=scope):
+            for _ in range(frames):
+                frame = scope.next_frame()
+                yield frame.image, frame.flowing
+
+        out.append(_pipeline_features(shown(), rng, 0.25, on_frame))
     return out
 
 
-def _loss(model_arrays, x, y):
-    w1, b1, w2, b2 = model_arrays
-    hidden = np.tanh(x @ w1 + b1)
-    logit = hidden @ w2 + b2
-    q = 0.5 * (1.0 + np.tanh(0.5 * logit))
-    eps = 1e-7
-    loss = -np.mean(y * np.log(q + eps) + (1 - y) * np.log(1 - q + eps))
-    return loss, hidden, q
+def collect_real(clips: Sequence[Path], negatives: Sequence[Path] = (), seed: int = 0,
+                 samples: int = REAL_SAMPLES, on_clip=None
+                 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{clip file name: (features (n, F), labels bool (n,))} from real footage.
+
+    Each clip gives its composites (app.lab.composite_bench) at the bleeds
+    clip_seed + 100 x REAL_VARIANTS, never the benchmark's (variant 0), labelled with their
+    exact `flowing` truth; a clip in `negatives` (footage without flowing blood) also gives
+    its first NEGATIVE_FRAMES frames, where every pixel is a true negative. Every blood pixel
+    and a quarter of the others (a tenth in the negative clips) are kept, then `samples`
+    drawn uniformly per clip, so that no clip outweighs the others.
+    """
+    from app.lab.composite_bench import clip_seed, composite_clip, read_frames
+
+    negative_names = {Path(n).name for n in negatives}
+    out = {}
+    for path in clips:
+        path = Path(path)
+        rng = np.random.default_rng([seed, zlib.crc32(path.name.encode())])
+        parts = []
+        for variant in REAL_VARIANTS:
+            composite, _ = composite_clip(path, clip_seed(path) + 100 * variant)
+            parts.append(_pipeline_features(zip(composite.frames, composite.flowing,
+                                                strict=True), rng, 0.25))
+        if path.name in negative_names:
+            frames, _ = read_frames(path, NEGATIVE_FRAMES)
+            parts.append(_pipeline_features(((f, None) for f in frames), rng, 0.1))
+        x = np.concatenate([p[0] for p in parts])
+        y = np.concatenate([p[1] for p in parts])
+        if len(y) > samples:
+            pick = np.sort(rng.choice(len(y), samples, replace=False))
+            x, y = x[pick], y[pick]
+        out[path.name] = (x, y)
+        if on_clip:
+            on_clip(path.name)
+    return out
 
 
 def fit(x: np.ndarray, y: np.ndarray, seed: int, hidden: int = 16, iterations: int = 1500,
         lr: float = 0.02, on_step=None, unused: tuple[str, ...] = ()
         ) -> tuple[ObservationModel, float]:
-    """Full-batch Adam on the mean cross-entropy; returns (model, final training loss).
-    The features named in `unused` get first-layer weights of zero, held there."""
-    x = x.astype(np.float64)
-    y = y.astype(np.float64)
+    """Full-batch Adam on the mean cross-entropy (torch, float32, on the CPU); returns
+    (model, final training loss). The features named in `unused` get first-layer weights of
+    zero, held there. The same data and seed give the same weights on one machine."""
+    import torch
+
     mean, std = x.mean(axis=0), x.std(axis=0) + 1e-6
-    xs = (x - mean) / std
     rng = np.random.default_rng([seed, 11])
     f = x.shape[1]
-    arrays = [rng.normal(0, 1 / np.sqrt(f), (f, hidden)), np.zeros(hidden),
-              rng.normal(0, 1 / np.sqrt(hidden), hidden), np.zeros(())]
+    w1 = rng.normal(0, 1 / np.sqrt(f), (f, hidden))
     off = [FEATURE_NAMES.index(name) for name in unused]
-    arrays[0][off] = 0.0
-    pi = float(y.mean())
-    arrays[3] = np.array(np.log(pi / (1 - pi)))
-    m = [np.zeros_like(a) for a in arrays]
-    v = [np.zeros_like(a) for a in arrays]
-    loss = np.nan
+    w1[off] = 0.0
+    w2 = rng.normal(0, 1 / np.sqrt(hidden), hidden)
+    pi = float(np.mean(y))
+    params = [torch.tensor(a, dtype=torch.float32, requires_grad=True)
+              for a in (w1, np.zeros(hidden), w2, np.log(pi / (1 - pi)))]
+    xs = torch.from_numpy(((x - mean) / std).astype(np.float32))
+    ys = torch.from_numpy(np.asarray(y, np.float32))
+    optimiser = torch.optim.Adam(params, lr=lr, betas=(0.9, 0.999), eps=1e-8)
+    loss = torch.tensor(float("nan"))
     for step in range(1, iterations + 1):
-        loss, h, q = _loss(arrays, xs, y)
-        g_logit = (q - y) / len(y)
-        g_w2 = h.T @ g_logit
-        g_b2 = g_logit.sum()
-        g_h = np.outer(g_logit, arrays[2]) * (1 - h ** 2)
-        grads = [xs.T @ g_h, g_h.sum(axis=0), g_w2, np.array(g_b2)]
-        grads[0][off] = 0.0
-        for k, g in enumerate(grads):
-            m[k] = 0.9 * m[k] + 0.1 * g
-            v[k] = 0.999 * v[k] + 0.001 * g ** 2
-            mh, vh = m[k] / (1 - 0.9 ** step), v[k] / (1 - 0.999 ** step)
-            arrays[k] = arrays[k] - lr * mh / (np.sqrt(vh) + 1e-8)
+        optimiser.zero_grad()
+        logit = torch.tanh(xs @ params[0] + params[1]) @ params[2] + params[3]
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logit, ys)
+        loss.backward()
+        if off:
+            params[0].grad[off] = 0.0
+        optimiser.step()
         if on_step:
-            on_step(step, float(loss))
-    w1, b1, w2, b2 = arrays
+            on_step(step, loss.item())
+    w1, b1, w2, b2 = (p.detach().numpy() for p in params)
     model = ObservationModel(mean=mean.astype(np.float32), std=std.astype(np.float32),
                              w1=w1.astype(np.float32), b1=b1.astype(np.float32),
                              w2=w2.astype(np.float32), b2=float(b2), class_prior=pi)
-    return model, float(loss)
+    return model, loss.item()
 
 
 def _metrics(model: ObservationModel, x: np.ndarray, y: np.ndarray) -> dict:
@@ -207,25 +258,60 @@ def _metrics(model: ObservationModel, x: np.ndarray, y: np.ndarray) -> dict:
             "iou_q_above_half": round(float(inter / max(union, 1)), 4)}
 
 
-def train_observation(out: Path, seed: int = 0, sequences: int = 24, frames: int = 45,
-                      iterations: int = 1500, hidden: int = 16, width: int = 640,
-                      height: int = 480, max_samples: int = 300_000, command: str = "",
-                      commit: str = "unknown", colour: bool = True,
-                      stream=None) -> dict:
-    """Collect the data, fit, write ``out`` (.npz) and its .json; returns the metadata."""
-    if sequences < 2:
-        raise ValueError(f"--sequences must be at least 2 (one is held out), got {sequences}.")
-    if frames < 3:
-        raise ValueError(f"--frames must be at least 3, got {frames}.")
-    tic = time.perf_counter()
-    with Progress("simulate", sequences * frames, stream=stream) as bar:
-        data = collect(seed, sequences, frames, width, height, lambda _: bar.advance())
-    x = np.concatenate([d[0] for d in data[:-1]])
-    y = np.concatenate([d[1] for d in data[:-1]])
+def assemble(sim: list[tuple[np.ndarray, np.ndarray]],
+             real: dict[str, tuple[np.ndarray, np.ndarray]] | None = None, seed: int = 0,
+             max_samples: int = 300_000, hold_out: str | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The training set: every simulated sequence but the last (held out for validation),
+    at most `max_samples` of their pixels drawn uniformly, and every real clip's samples but
+    those of `hold_out` (a clip's file name)."""
+    x = np.concatenate([d[0] for d in sim[:-1]])
+    y = np.concatenate([d[1] for d in sim[:-1]])
     if len(y) > max_samples:
         pick = np.sort(np.random.default_rng([seed, 13]).choice(len(y), max_samples,
                                                                 replace=False))
         x, y = x[pick], y[pick]
+    if real:
+        if hold_out is not None and hold_out not in real:
+            raise ValueError(f"--hold-out {hold_out!r} is none of the real clips: "
+                             f"{', '.join(sorted(real))}")
+        kept = [v for name, v in sorted(real.items()) if name != hold_out]
+        x = np.concatenate([x] + [v[0] for v in kept])
+        y = np.concatenate([y] + [v[1] for v in kept])
+    return x, y
+
+
+def train_observation(out: Path, seed: int = 0, sequences: int = 24, frames: int = 45,
+                      iterations: int = 1500, hidden: int = 16, width: int = 640,
+                      height: int = 480, max_samples: int = 300_000, command: str = "",
+                      commit: str = "unknown", colour: bool = True,
+                      real: Sequence[Path] = (), negatives: Sequence[Path] = (),
+                      hold_out: str | None = None, stream=None) -> dict:
+    """Collect the data, fit, write ``out`` (.npz) and its .json; returns the metadata.
+
+    `real` clips add their composites and `negatives` (a subset of them) their frames
+    without flowing blood (collect_real); `hold_out` leaves one of them out by file name.
+    """
+    if sequences < 2:
+        raise ValueError(f"--sequences must be at least 2 (one is held out), got {sequences}.")
+    if frames < 3:
+        raise ValueError(f"--frames must be at least 3, got {frames}.")
+    real = [Path(p) for p in real]
+    names = {p.name for p in real}
+    stray = sorted(Path(n).name for n in negatives if Path(n).name not in names)
+    if stray:
+        raise ValueError(f"--negative clips must be among the real clips: {', '.join(stray)}")
+    if hold_out is not None and hold_out not in names:
+        raise ValueError(f"--hold-out {hold_out!r} is none of the real clips")
+    tic = time.perf_counter()
+    with Progress("simulate", sequences * frames, stream=stream) as bar:
+        data = collect(seed, sequences, frames, width, height, lambda _: bar.advance())
+    real_data = {}
+    if real:
+        with Progress("real clips", len(real), stream=stream, unit="clips") as bar:
+            real_data = collect_real([p for p in real if p.name != hold_out], negatives, seed,
+                                     on_clip=lambda _: bar.advance())
+    x, y = assemble(data, real_data, seed, max_samples)
     sim_s = time.perf_counter() - tic
     with Progress("train observation", iterations, stream=stream, unit="steps") as bar:
         def on_step(step: int, loss: float) -> None:
@@ -234,6 +320,17 @@ def train_observation(out: Path, seed: int = 0, sequences: int = 24, frames: int
 
         model, loss = fit(x, y, seed, hidden=hidden, iterations=iterations, on_step=on_step,
                           unused=() if colour else COLOUR_FEATURES)
+    negative_names = sorted({Path(n).name for n in negatives} - {hold_out})
+    data_note = (f"sim cavity scene, randomised look (light, white balance, blood tone, "
+                 f"stains, clamp) through sim.scope's moving scope (motion, foreign "
+                 f"instruments, smoke, fog), seeds 5000 + 100 * {seed} + "
+                 f"0..{sequences - 1} (the last held out), {frames} frames at "
+                 f"{width}x{height}, features as the default Pipeline reads them")
+    if real_data:
+        data_note += (f"; real footage: {len(real_data)} clips' composites (bleeds "
+                      f"clip_seed + 100 x {list(REAL_VARIANTS)}), their frames without "
+                      f"flowing blood for {len(negative_names)} of them, {REAL_SAMPLES} pixels "
+                      f"a clip")
     meta = {"command": command, "seed": seed, "commit": commit,
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "seconds": round(time.perf_counter() - tic, 1), "simulation_seconds": round(sim_s, 1),
@@ -243,10 +340,8 @@ def train_observation(out: Path, seed: int = 0, sequences: int = 24, frames: int
             "class_prior": round(model.class_prior, 4), "training_samples": int(len(y)),
             "training_cross_entropy": round(loss, 4),
             "validation": _metrics(model, *data[-1]),
-            "data": f"sim cavity scene, randomised look (light, white balance, blood tone, "
-                    f"stains, clamp) through sim.scope's moving scope (motion, foreign "
-                    f"instruments, smoke, fog), seeds 5000 + 100 * {seed} + "
-                    f"0..{sequences - 1} (the last held out), {frames} frames at "
-                    f"{width}x{height}, features as the default Pipeline reads them"}
+            "real_clips": sorted(real_data), "negative_clips": negative_names,
+            "held_out": hold_out,
+            "data": data_note}
     save_model(model, out, meta)
     return meta

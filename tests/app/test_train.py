@@ -91,3 +91,48 @@ def test_train_observation_end_to_end_and_reproducible(tmp_path: Path, capsys) -
 def test_train_observation_refuses_too_few_sequences(tmp_path: Path, capsys) -> None:
     code = main(["train", "observation", "--sequences", "1", "--out", str(tmp_path / "o.npz")])
     assert code == 2 and "at least 2" in capsys.readouterr().err
+
+
+def _real(name: str) -> Path:
+    from tests.samples import SHARED, missing
+
+    path = SHARED / "data" / "real" / name
+    if not path.is_file():
+        missing(f"no real clip {path}")
+    return path
+
+
+SMOKE = "lap_smoke_nobleed_desmoke-lap_input9.avi"  # 50 frames, no flowing blood
+STILLS = "robotic_suturing_endovis_2hz_intel.mp4"  # 20 frames
+
+
+@pytest.mark.slow
+def test_train_observation_learns_from_real_clips_and_leaves_one_out(tmp_path: Path) -> None:
+    from app.lab.train_observation import REAL_SAMPLES
+
+    smoke, stills = _real(SMOKE), _real(STILLS)
+    base, real = tmp_path / "sim.npz", tmp_path / "real.npz"
+    assert main(["train", "observation", "--out", str(base), *OBS_TINY]) == 0
+    assert main(["train", "observation", "--out", str(real), *OBS_TINY, "--real", str(smoke),
+                 str(stills), "--negative", SMOKE, "--hold-out", STILLS]) == 0
+    sim_only = json.loads(base.with_suffix(".json").read_text())
+    meta = json.loads(real.with_suffix(".json").read_text())
+    assert meta["real_clips"] == [SMOKE] and meta["negative_clips"] == [SMOKE]
+    assert meta["held_out"] == STILLS and "real footage" in meta["data"]
+    # The held-out clip gave nothing; the other its composites and its negative frames, a
+    # clip's worth of pixels (two composites of 50 frames at 160x120 hold more than that).
+    assert meta["training_samples"] - sim_only["training_samples"] == REAL_SAMPLES
+    assert sim_only["real_clips"] == [] and sim_only["held_out"] is None
+
+
+def test_train_observation_refuses_negatives_and_hold_outs_it_was_not_given(
+        tmp_path: Path, capsys) -> None:
+    smoke = _real(SMOKE)
+    out = str(tmp_path / "o.npz")
+    assert main(["train", "observation", "--out", out, *OBS_TINY, "--real", str(smoke),
+                 "--negative", "elsewhere.mp4"]) == 2
+    assert "among the real clips: elsewhere.mp4" in capsys.readouterr().err
+    assert main(["train", "observation", "--out", out, *OBS_TINY, "--real", str(smoke),
+                 "--hold-out", STILLS]) == 2
+    assert "none of the real clips" in capsys.readouterr().err
+    assert not (tmp_path / "o.npz").exists()

@@ -9,6 +9,7 @@ from core.egomotion import (
     compose,
     corner_shift,
     fit_background,
+    local_residual,
     residual_flow,
     warp_map,
 )
@@ -95,3 +96,51 @@ def test_bad_input_is_refused():
         fit_background(np.zeros((H, W, 2), np.float32), np.zeros((H, W), np.uint8))
     with pytest.raises(ValueError, match="min_inliers"):
         MotionParams(min_inliers=2.0)
+
+
+def parallax(shape=(H, W)):
+    """Flow no affine explains: tissue in front moving 1.5 px/frame faster to the right, the
+    step between the two depths smoothed over 20 px (a fold), plus a slow bulge."""
+    y, x = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32)
+    flow = np.zeros(shape + (2,), np.float32)
+    flow[..., 0] = 1.5 / (1.0 + np.exp(-(x - shape[1] / 2) / 5.0))
+    flow[..., 1] = 0.4 * np.sin(np.pi * y / shape[0]) * np.sin(np.pi * x / shape[1])
+    return flow
+
+
+def test_the_local_mean_takes_out_parallax_and_keeps_a_stream_over_it():
+    tissue = parallax()
+    stream = np.zeros((H, W), bool)
+    stream[20:70, 80:84] = True  # 4 px wide, on the faster tissue
+    flow = tissue.copy()
+    flow[stream] += (0.0, 0.8)  # running down over it
+    out = local_residual(flow, ~stream, 15)
+    # What the affine model leaves of the tissue is under 0.1 px/frame once the local mean is
+    # out (it was up to 0.75 from the mean of the two depths), and the stream keeps nearly
+    # all its 0.8.
+    leftover = np.hypot(*np.moveaxis(out[~stream], -1, 0))
+    before = np.hypot(*np.moveaxis(flow[~stream] - flow[~stream].mean(axis=0), -1, 0))
+    assert np.percentile(leftover, 95) < 0.1 < np.percentile(before, 95)
+    assert np.median(np.hypot(*np.moveaxis(out[stream], -1, 0))) > 0.7
+
+
+def test_the_local_mean_only_reads_usable_pixels_and_leaves_what_it_cannot_see():
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[:, :40] = (2.0, 0.0)  # a moving instrument the caller hides: not the tissue's motion
+    usable = np.ones((H, W), bool)
+    usable[:, :40] = False
+    out = local_residual(flow, usable, 15)
+    assert np.allclose(out[:, 60:], 0.0)  # the tissue beside it has nothing taken out
+    # Under the instrument, far from any usable pixel, nothing is known of the tissue's
+    # motion: the flow is left as it was; near it, the tissue's own (zero) mean is used.
+    nothing = local_residual(flow, np.zeros((H, W), bool), 15)
+    assert np.array_equal(nothing, flow)
+    assert np.allclose(out[:, 30:40], (2.0, 0.0))
+
+
+def test_a_bad_local_box_is_refused():
+    for bad in (1, -3, 2.5):
+        with pytest.raises(ValueError, match="local_px"):
+            MotionParams(local_px=bad)
+    with pytest.raises(ValueError, match="differ in size"):
+        local_residual(np.zeros((H, W, 2), np.float32), np.ones((H, W - 1), bool), 15)
