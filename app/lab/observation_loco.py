@@ -60,14 +60,15 @@ def _scores(path: Path, config: PipelineConfig, negative: bool) -> dict:
 
 def run_leave_one_clip_out(clips: Sequence[Path], negatives: Sequence[str] = NO_FLOWING_BLOOD,
                            seed: int = 0, sequences: int = 24, frames: int = 45,
-                           iterations: int = 1500, weights_dir: Path | None = None,
+                           iterations: int = 1500, hidden: int = 16,
+                           weights_dir: Path | None = None,
                            on_step: Callable[[str], None] | None = None) -> dict:
     """Train and score one model per clip, as the module docstring says.
 
     Args:
         clips: the real clips (at least 2).
         negatives: file names of the clips without flowing blood.
-        seed, sequences, frames, iterations: as `clearfield train observation`.
+        seed, sequences, frames, iterations, hidden: as `clearfield train observation`.
         weights_dir: where each fold's weights go (observation-without-STEM.npz); None: a
             temporary folder, removed after.
         on_step: called with a line of progress.
@@ -94,7 +95,7 @@ def run_leave_one_clip_out(clips: Sequence[Path], negatives: Sequence[str] = NO_
         for clip in clips:
             negative = clip.name in negative_names
             x, y = assemble(sim, real, seed, hold_out=clip.name)
-            model, loss = fit(x, y, seed, iterations=iterations)
+            model, loss = fit(x, y, seed, hidden=hidden, iterations=iterations)
             path = folder / f"observation-without-{clip.stem}.npz"
             save_model(model, path, {"held_out": clip.name, "seed": seed,
                                      "training_samples": int(len(y)),

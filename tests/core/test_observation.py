@@ -143,7 +143,7 @@ def test_shipped_weights_load_and_give_a_known_output():
 
 # Still grey tissue and a moving red patch, through the shipped weights (retraining them
 # changes these figures: regenerate with blood_probability(features(*fixed_input()), ...)).
-SHIPPED_Q = [4.7982e-06, 0.999532]
+SHIPPED_Q = [5.5745e-04, 0.996029]
 
 
 def test_the_still_gate_caps_the_evidence_where_nothing_moves():
