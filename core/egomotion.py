@@ -250,8 +250,8 @@ def local_residual(flow: np.ndarray, usable: np.ndarray, box_px: int) -> np.ndar
     for size, share in ((box_px * _WIDER, _WIDER_SHARE), (box_px, _LOCAL_SHARE)):
         count = cv2.blur(weight, (size, size), borderType=cv2.BORDER_REFLECT)
         total = cv2.blur(weighted, (size, size), borderType=cv2.BORDER_REFLECT)
-        enough = count >= share
-        mean[enough] = total[enough] / count[enough, None]
+        local = total / np.maximum(count, _WIDER_SHARE)[..., None]
+        cv2.copyTo(local, (count >= share).view(np.uint8), mean)
     return cv2.subtract(flow, mean)
 
 
