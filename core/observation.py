@@ -45,18 +45,18 @@ class ObservationParams:
     texture_gate: bool = False
     # No motion, no evidence of *flowing* blood: where the flow (relative to the tissue) is
     # below still_px px/frame on the working grid, the likelihood ratio is at most
-    # still_ratio. 0 = off. The model, trained on the simulator alone, reads red, dark
-    # and saturated as blood even at zero flow (on a real clip whose flow the motion fit
-    # could not follow, q > 0.5 on 36 % of the pixels); the paper's own evidence is flow
-    # above gamma_o, and below it the paper's P(z=clear|b) / P(z=clear|not b) =
-    # 0.05 / 0.8 = 0.0625 (Sec. IV-A), the default cap. Off by default: measured (the state
-    # forgotten at each jump; mean share flagged on real clips without flowing blood, off ->
-    # 0.2 px):
-    # endonerf 28.4 -> 9.2 %, the 2 Hz suturing stills 22.8 -> 15.8 %; the simulator's
-    # still scenes 0.879 -> 0.870 mean IoU, motion scenes 0.922 -> 0.916; but the
-    # procedural clips 0.667 -> 0.611 (0.648 at 0.1 px), below issue 19's "no worse"
-    # (docs/results.md). 0 = off.
-    still_px: float = 0.0
+    # still_ratio, the paper's P(z=clear|b) / P(z=clear|not b) = 0.05 / 0.8 = 0.0625 (Sec.
+    # IV-A). 0 = off. The weights trained with real footage (issue 19) flag a settled pool
+    # in a still simulated view (2.5 % of the frame by frame 27; tests/sim/test_field.py)
+    # without it. Measured against off (docs/results.md): at 0.05 px/frame, EndoNeRF 8.1 ->
+    # 7.5 % flagged, the 2 Hz stills 12.2 -> 10.5 %, the composites' mean IoU 0.397 ->
+    # 0.401, the simulator's still scenes 0.905 -> 0.908, motion scenes 0.893 -> 0.917, the
+    # procedural clips (seed 9) 0.764 -> 0.774. At 0.1, better on the real clips (6.8 %,
+    # 8.0 %, 0.413), but slow blood below it then counts as clear, joins the background
+    # fit's samples, and a still cavity's state drifts 5.3 px in 300 frames (limit 1 px,
+    # tests/sim/test_field.py). With the issue 13 weights a gate of 0.2 had cost the
+    # procedural clips 0.667 -> 0.611 (seed 2).
+    still_px: float = 0.05
     still_ratio: float = 0.0625
 
     def __post_init__(self) -> None:

@@ -157,8 +157,11 @@ def test_the_still_gate_caps_the_evidence_where_nothing_moves():
                              w2=np.zeros(2, np.float32), b2=0.0, class_prior=0.5)
     q = np.full((2, 3), 0.99, np.float32)  # the model is sure: blood
     magnitude = np.array([[0.0, 0.1, 0.19], [0.2, 0.5, 3.0]], np.float32)
-    off, _ = likelihoods(q, model, ObservationParams(), magnitude)
-    assert np.allclose(off, 99.0, rtol=1e-3)  # the gate is off by default
+    off, _ = likelihoods(q, model, ObservationParams(still_px=0.0), magnitude)
+    assert np.allclose(off, 99.0, rtol=1e-3)  # 0: no gate
+    default, _ = likelihoods(q, model, ObservationParams(), magnitude)
+    assert default[0, 0] == pytest.approx(0.0625) and np.allclose(default.ravel()[1:], 99.0,
+                                                                    rtol=1e-3)  # 0.05 px
     gated, clear = likelihoods(q, model, ObservationParams(still_px=0.2), magnitude)
     assert np.allclose(gated[0], 0.0625) and np.allclose(gated[1], 99.0, rtol=1e-3)
     assert np.all(clear == 1.0)
