@@ -49,10 +49,8 @@ def flagged_over_clip(path: Path, config: PipelineConfig) -> dict:
             "frames": len(shares)}
 
 
-def _scores(path: Path, config: PipelineConfig, negative: bool) -> dict:
-    composite, _ = composite_clip(path)
-    scores = score_composite(composite, config)
-    row = {"composite_iou": scores["composite_iou"]}
+def _scores(path: Path, composite, config: PipelineConfig, negative: bool) -> dict:
+    row = {"composite_iou": score_composite(composite, config)["composite_iou"]}
     if negative:
         row |= flagged_over_clip(path, config)
     return row
@@ -102,9 +100,10 @@ def run_leave_one_clip_out(clips: Sequence[Path], negatives: Sequence[str] = NO_
                                      "training_cross_entropy": round(loss, 4)})
             held = dataclasses.replace(
                 PipelineConfig(), observation_params=ObservationParams(weights=str(path)))
+            composite, _ = composite_clip(clip)  # the benchmark's bleed, made once
             row = {"clip": clip.name, "negative": negative,
-                   "default": _scores(clip, PipelineConfig(), negative),
-                   "held_out": _scores(clip, held, negative)}
+                   "default": _scores(clip, composite, PipelineConfig(), negative),
+                   "held_out": _scores(clip, composite, held, negative)}
             rows.append(row)
             say(f"{clip.name}: composite IoU {row['default']['composite_iou']:.3f} (default) "
                 f"-> {row['held_out']['composite_iou']:.3f} (trained without it)")
