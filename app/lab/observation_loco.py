@@ -13,7 +13,6 @@ scored beside it on the same clips, in the same run. `python -m bench loco`.
 
 from __future__ import annotations
 
-import dataclasses
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -98,8 +97,7 @@ def run_leave_one_clip_out(clips: Sequence[Path], negatives: Sequence[str] = NO_
             save_model(model, path, {"held_out": clip.name, "seed": seed,
                                      "training_samples": int(len(y)),
                                      "training_cross_entropy": round(loss, 4)})
-            held = dataclasses.replace(
-                PipelineConfig(), observation_params=ObservationParams(weights=str(path)))
+            held = PipelineConfig(observation_params=ObservationParams(weights=str(path)))
             composite, _ = composite_clip(clip)  # the benchmark's bleed, made once
             row = {"clip": clip.name, "negative": negative,
                    "default": _scores(clip, composite, PipelineConfig(), negative),

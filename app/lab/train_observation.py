@@ -82,7 +82,6 @@ def _motion(rng: np.random.Generator):
                        instruments=instruments, haze=haze)
 
 
-MOVING_PX = 0.05  # blood image motion, px/frame at the input size, that counts as flowing
 REAL_VARIANTS = (11, 12)  # the composites' bleeds for training: clip_seed + 100 x variant
 REAL_SAMPLES = 12_000  # pixels drawn per real clip (a sixth of the simulated ones in all)
 NEGATIVE_FRAMES = 400  # frames read of a clip without flowing blood
