@@ -27,7 +27,7 @@ import numpy as np
 
 from core.age import pick_points
 from core.control import ControlParams, TrajectoryController
-from core.geometry import apply, lift_path
+from core.geometry import apply, invert, lift_path
 from core.masking import shaft_silhouette
 from core.perception import Perception
 from core.pipeline import FrameResult, Pipeline, PipelineConfig
@@ -44,15 +44,22 @@ from core.ports import (
     ValveError,
     smooth_depth,
 )
+from core.registration import OnlineRegistration, RegistrationParams, correction
 from core.residual import residual_blood
+from core.tooltrack import ToolTrackParams, locate_tool
 
-__all__ = ["MODES", "AutonomyLoop", "Decision", "ExecutionHook", "LoopConfig", "LoopEvent",
-           "LoopMetrics", "Mode", "Phase", "Proposal", "auto_approve", "wait"]
+__all__ = ["MODES", "REGISTRATIONS", "AutonomyLoop", "Decision", "ExecutionHook", "LoopConfig",
+           "LoopEvent", "LoopMetrics", "Mode", "Phase", "Proposal", "Registration", "auto_approve",
+           "wait"]
 
 MAX_EVENTS = 10_000  # the loop's own history of events; a long session drops the oldest
 _OCCLUSION_KERNEL = np.ones((9, 41), np.uint8)  # 20 px each side along the stereo baseline
 Mode = Literal["paper", "closed-loop"]
 MODES: tuple[str, ...] = get_args(Mode)
+# "fixed": T_base_camera as the calibration file has it; "online": estimated from the tool
+# seen in the image (core.registration), the file its prior (the paper's Sec. V-B).
+Registration = Literal["fixed", "online"]
+REGISTRATIONS: tuple[str, ...] = get_args(Registration)
 
 
 class Phase(enum.StrEnum):
@@ -111,7 +118,8 @@ class LoopEvent:
     """Something the loop did, for the record: what, when (loop clock) and the details.
 
     Kinds: reference, proposal, skipped, declined, execute, executed, abort, fault, valve,
-    rested, stop.
+    rested, stop, registration (an online solve: its residual and correction), registration
+    hold (an execution stopped: the estimate moved its goals by more than the limit).
     """
 
     kind: str
@@ -148,10 +156,19 @@ class LoopConfig:
     detect_on_thread: bool | None = None
     control: ControlParams = ControlParams()  # the step law; the workspace comes from the
     # calibration
+    registration: Registration = "online"
+    track_every_s: float = 0.1  # the tool looked for in the stereo pair at most this often
+    max_pair_skew_s: float = 0.02  # a frame and a measured_cp further apart are not paired
+    min_track_confidence: float = 0.5
+    registration_params: RegistrationParams = RegistrationParams()
+    tool: ToolTrackParams = ToolTrackParams()
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.registration not in REGISTRATIONS:
+            raise ValueError(f"registration must be one of {', '.join(REGISTRATIONS)}, got "
+                             f"{self.registration!r}")
         for name in ("frame_stall_s", "max_pose_age_s", "max_tick_gap_s", "veto_cooldown_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0 s, got {getattr(self, name)}")
@@ -227,6 +244,13 @@ class AutonomyLoop:
             workspace_max_m=calibration.workspace_max_m)
         self._registered = arm is not None and calibration.T_base_camera is not None
         self._T_camera_base = calibration.T_camera_base if self._registered else None
+        # Online: the tool seen in the image refines the file's transform (core.registration).
+        self.registration: OnlineRegistration | None = None
+        if (self._registered and config.registration == "online"
+                and calibration.baseline_mm is not None):
+            self.registration = OnlineRegistration(calibration.T_base_camera,
+                                                   config.registration_params)
+        self._last_track_s = -np.inf
         self.phase = Phase.DETECTING
         self.proposal: Proposal | None = None
         self.controller: TrajectoryController | None = None
@@ -252,6 +276,14 @@ class AutonomyLoop:
     def advisory(self) -> bool:
         """True when nothing can be executed: no arm, no registration or no depth."""
         return not self._registered or self.depth is None
+
+    @property
+    def T_base_camera(self) -> np.ndarray | None:  # noqa: N802 - the frames' names
+        """The registration the loop lifts with now: the calibration's, or the online
+        estimate once it is well conditioned."""
+        if self.registration is not None:
+            return self.registration.T_base_camera
+        return self.calibration.T_base_camera
 
     def tip_base_m(self) -> np.ndarray | None:
         """The measured tip in the base frame (m), or None without an arm."""
@@ -465,12 +497,65 @@ class AutonomyLoop:
                         f"calibration's {self.camera.width}x{self.camera.height}", now)
             return
         self.last_frame = frame
+        if (self.registration is not None and frame.has_right
+                and now - self._last_track_s >= self.config.track_every_s):
+            self._last_track_s = now
+            self._track(frame, now)
         ignore = self.tool_ignore_mask()
         if self.config.mode == "closed-loop" and self.reference is None:
             self._take_reference(frame, ignore, now)
         if self.phase in (Phase.HOLDING, Phase.DONE):
             return  # the paper's trial detects no more once it has executed
         self.perception.submit(frame, ignore)
+
+    def _track(self, frame: Frame, now: float) -> None:
+        """The tool in the stereo pair, paired with measured_cp, and the registration updated:
+        the loop lifts with a new estimate once it is well conditioned; one that moves an
+        executing trajectory's goals by more than the limit stops it (the arm first)."""
+        try:
+            pose, pose_s = self.arm.measured_cp()
+        except Exception:  # noqa: BLE001 - the control tick reports an arm that fails
+            return
+        if abs(pose_s - frame.time_s) > self.config.max_pair_skew_s:
+            return
+        tip_base = np.asarray(pose)[:3, 3]
+        T_camera_base = self._T_camera_base
+        tip_mm = 1000.0 * apply(T_camera_base, tip_base)
+        rcm_mm = 1000.0 * apply(T_camera_base, np.zeros(3))
+        up_mm = tip_mm + 20.0 * (rcm_mm - tip_mm) / max(np.linalg.norm(rcm_mm - tip_mm), 1e-6)
+        seen = locate_tool(frame.image, frame.right, self.camera, self.calibration.baseline_mm,
+                           tip_mm, up_mm, self.config.tool)
+        if (not seen.found or seen.occluded
+                or seen.confidence < self.config.min_track_confidence):
+            return
+        registration = self.registration
+        registration.add(seen.tip_camera_mm / 1000.0, tip_base, frame.time_s, seen.confidence)
+        goals = None
+        if self.proposal is not None and self.proposal.executable:
+            goals = self.proposal.waypoints_base_m
+        before = registration.T_base_camera.copy()
+        update = registration.update(now)
+        if update is None:
+            return
+        self._emit("registration", now, **update.as_dict())
+        if not update.accepted:
+            return
+        self._T_camera_base = invert(registration.T_base_camera)
+        if goals is None:
+            return
+        moved_mm, turned_deg = correction(before, registration.T_base_camera, goals)
+        limit = registration.params.hold_correction_mm
+        if moved_mm <= limit:
+            return
+        reason = (f"the registration moved the trajectory's goals by {moved_mm:.1f} mm and "
+                  f"{turned_deg:.1f} deg (limit {limit:g} mm)")
+        if self.phase is Phase.EXECUTING:
+            self._halt(now)  # first: the arm stops where it is
+            self.phase = Phase.DETECTING
+            self._emit("registration hold", now, reason=reason, correction_mm=moved_mm,
+                       correction_deg=turned_deg)
+        elif self.phase is Phase.PROPOSED:
+            self._decline(reason, now)
 
     def _seen(self, frame: Frame, ignore: np.ndarray | None, result: FrameResult,
               now: float) -> None:
@@ -599,7 +684,7 @@ class AutonomyLoop:
         if len(points_mm) == 0:
             self._skip("no valid depth along the path", now)
             return None
-        waypoints = apply(self.calibration.T_base_camera, points_mm / 1000.0)
+        waypoints = apply(self.T_base_camera, points_mm / 1000.0)
         # Goals outside the workspace box (on the cavity's walls) are dropped like invalid
         # depth, so the rest of the path can still be executed; the controller checks again.
         low = np.asarray(self.control_params.workspace_min_m)

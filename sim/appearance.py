@@ -111,6 +111,12 @@ def stain_thickness(rng, tex, shape, s, inside, outside, n_in=3, n_out=6) -> np.
 def rasterise_tools(shape, tools) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rasterise metal segments as shaded cylinders.
 
+    Args:
+        shape: (H, W) of the image.
+        tools: (p0, p1, half_width_px) each, the ends (row, col); the half-width a number, or
+            (at p0, at p1) for a shaft seen in perspective (a line's inverse depth, and so its
+            width, varies linearly along its image).
+
     Returns:
         mask (H, W) bool; then, for the N masked pixels: base colour (N, 3), lateral coordinate
         u (N,) in -1..1 across the cylinder, tool index (N,).
@@ -121,6 +127,8 @@ def rasterise_tools(shape, tools) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
         d = p1 - p0
         a = np.clip(((rr - p0[0]) * d[0] + (cc - p0[1]) * d[1]) / (d @ d), 0.0, 1.0)
         dr, dc = rr - (p0[0] + a * d[0]), cc - (p0[1] + a * d[1])
+        if np.ndim(hw):
+            hw = np.float32(hw[0]) + np.float32(hw[1] - hw[0]) * a
         u = np.sign(dr * d[1] - dc * d[0] + 1e-6) * np.hypot(dr, dc) / hw
         better = np.abs(u) < np.abs(best_u)
         best_u[better], idx[better] = u[better], k

@@ -257,16 +257,32 @@ class Endoscope:
             cut = a + t * (b - a)
             a, b = (cut, b) if a[2] < near else (a, cut)
         ends = [np.array([k.fy * p[1] / p[2] + k.cy, k.fx * p[0] / p[2] + k.cx]) for p in (a, b)]
-        half = radius_mm * k.fx / (0.5 * (a[2] + b[2]))
-        lo = np.floor(np.minimum(*ends) - half - 1).astype(int)
-        hi = np.ceil(np.maximum(*ends) + half + 2).astype(int)
+        halves = (radius_mm * k.fx / a[2], radius_mm * k.fx / b[2])  # perspective: wider nearer
+        half = max(halves)
+        lo = np.floor(np.minimum(*ends) - half - 2).astype(int)
+        hi = np.ceil(np.maximum(*ends) + half + 3).astype(int)
         lo = np.maximum(lo, 0)
         hi = np.minimum(hi, [k.height, k.width])
         if np.any(hi <= lo):
             return None
         shape = (int(hi[0] - lo[0]), int(hi[1] - lo[1]))
-        mask, base, u, _ = rasterise_tools(shape, [(ends[0] - lo, ends[1] - lo, half)])
-        return (int(lo[0]), int(lo[1])), mask, base, u
+        # Rasterised half a pixel wider, then each edge pixel blended by how much of it the
+        # shaft covers (a camera integrates over the pixel): its edges are sub-pixel, as a
+        # real instrument's are, where a hard mask would quantise them to whole pixels.
+        grown = (halves[0] + 0.5, halves[1] + 0.5)
+        mask, _, u_grown, _ = rasterise_tools(shape, [(ends[0] - lo, ends[1] - lo, grown)])
+        rr, cc = np.nonzero(mask)
+        d = ends[1] - ends[0]
+        along = np.clip(((rr - ends[0][0] + lo[0]) * d[0] + (cc - ends[0][1] + lo[1]) * d[1])
+                        / (d @ d), 0.0, 1.0)
+        hw = halves[0] + (halves[1] - halves[0]) * along
+        distance = np.abs(u_grown) * (hw + 0.5)
+        alpha = np.clip(hw + 0.5 - distance, 0.0, 1.0).astype(np.float32)
+        u = np.sign(u_grown) * np.minimum(distance / hw, 0.999)
+        n_z = np.sqrt(1.0 - u ** 2)[:, None]
+        base = (np.float32([0.50, 0.52, 0.55]) * (0.2 + 0.6 * n_z)
+                + np.float32([0.0, 0.02, 0.09])).astype(np.float32)
+        return (int(lo[0]), int(lo[1])), mask, base, u.astype(np.float32), alpha
 
     def render(self, blood_mm: np.ndarray, velocity_mm_s: np.ndarray, frame_index: int,
                gain: float, twinkle_rng: np.random.Generator, noise_rng: np.random.Generator,
@@ -299,7 +315,7 @@ class Endoscope:
         present = depth > BLOOD_EPS_MM
         tool_mask = np.zeros(depth.shape, bool)
         if static["tools"] is not None:
-            tool_mask = static["tools"][0]
+            tool_mask = static["tools"][0].copy()  # the moving shafts are added to it below
             present &= ~tool_mask
         depth *= present
         # Interpolate momentum (depth x velocity), not velocity: at a wet front an almost
@@ -339,15 +355,18 @@ class Endoscope:
         for segment in (self._shaft_segment(view, *shaft) for shaft in shafts_mm):
             if segment is None:
                 continue
-            (r0, c0), mask, base, u = segment
+            (r0, c0), mask, base, u, alpha = segment
             h, w = mask.shape
             window = np.s_[r0:r0 + h, c0:c0 + w]
             shine = 1.0 * np.exp(-(((u - 0.3) / 0.15) ** 2)) * g2
-            image[window][mask] = base + shine[:, None]
-            tool_mask[window] |= mask
-            present[window] &= ~mask
-            depth[window][mask] = 0.0
-            flow_rc[window][mask] = 0.0
+            a3 = alpha[:, None]
+            image[window][mask] = a3 * (base + shine[:, None]) + (1.0 - a3) * image[window][mask]
+            inside = mask.copy()
+            inside[mask] = alpha >= 0.5  # the truth: pixels whose centre the shaft covers
+            tool_mask[window] |= inside
+            present[window] &= ~inside
+            depth[window][inside] = 0.0
+            flow_rc[window][inside] = 0.0
         out = cv2.multiply(image, static["vignette3"], scale=float(gain))
         # Sensor noise, fresh each frame: random bytes through a 256-entry inverse normal
         # table (Gaussian to +-2.9 sigma), 10x cheaper than drawing normals; then 8 bits,

@@ -15,6 +15,7 @@ import numpy as np
 from core import PipelineConfig
 from core.autonomy import (
     MODES,
+    REGISTRATIONS,
     AutonomyLoop,
     Decision,
     ExecutionHook,
@@ -22,6 +23,7 @@ from core.autonomy import (
     Mode,
     Phase,
     Proposal,
+    Registration,
     auto_approve,
 )
 from sim.field import SurgicalField
@@ -52,6 +54,9 @@ class TrialConfig:
     depth: DepthName = "stereo"  # "stereo" (SGBM on the simulated pair) or "exact" (oracle)
     calibration_error_deg: float = 0.0  # deliberate error in T_base_camera, for robustness
     calibration_error_mm: float = 0.0
+    # "online": T_base_camera estimated from the tool seen in the image (the calibration its
+    # prior, the paper's Sec. V-B); "fixed": the calibration as it is.
+    registration: Registration = "online"
     probe_depth_mm: float | None = None  # None: the paper's 5 mm (paper), none (closed loop)
     clearance_mm: float = 1.0  # closed loop: goals this far above the tissue seen before
     tool_margin_px: float = 8.0  # widening of the projected tool mask
@@ -76,6 +81,9 @@ class TrialConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.registration not in REGISTRATIONS:
+            raise ValueError(f"registration must be one of {', '.join(REGISTRATIONS)}, got "
+                             f"{self.registration!r}")
         if self.depth not in DEPTH_SOURCES:
             raise ValueError(f"depth must be one of {', '.join(DEPTH_SOURCES)}, got "
                              f"{self.depth!r}")
@@ -167,7 +175,8 @@ class Trial:
                                  clearance_mm=cfg.clearance_mm, rest_depth_mm=cfg.rest_depth_mm,
                                  rest_base_m=rest, tool_margin_px=cfg.tool_margin_px,
                                  veto_cooldown_s=cfg.veto_cooldown_s,
-                                 revisit_after_s=cfg.revisit_after_s)
+                                 revisit_after_s=cfg.revisit_after_s,
+                                 registration=cfg.registration)
         w = self.world
         self.loop = AutonomyLoop(w.camera, w.calibration, w.clock, arm=w.arm, depth=w.depth,
                                  valve=w.valve, config=loop_config, pipeline=cfg.pipeline,

@@ -1,0 +1,160 @@
+"""core.registration: T_base_camera from tip pairs, robustly, with the calibration as prior."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.geometry import apply, make_transform, perturb
+from core.registration import (
+    OnlineRegistration,
+    RegistrationParams,
+    correction,
+    solve_registration,
+)
+
+T_TRUE = make_transform(np.eye(3), [0.0, 0.055, -0.01])  # the trials' camera over the field
+
+
+def _path_camera_m(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Tip positions a suction path sweeps, camera frame, m: 40 mm across, 6 mm of depth."""
+    s = np.linspace(0.0, 1.0, n)
+    return np.stack([-0.02 + 0.035 * s + 0.004 * np.sin(9 * s),
+                     -0.012 + 0.03 * s ** 1.5, 0.094 + 0.006 * rng.random(n)], axis=1)
+
+
+def _noisy(reg: OnlineRegistration, camera_m: np.ndarray, rng) -> np.ndarray:
+    return camera_m + rng.normal(size=camera_m.shape) * np.array(
+        [reg.sigma_camera_m(c) for c in camera_m])
+
+
+def test_exact_pairs_recover_the_transform_from_a_lab_sized_error():
+    rng = np.random.default_rng(0)
+    prior = perturb(T_TRUE, 5.0, 10.0, rng, length_unit="m")
+    camera = _path_camera_m(40, rng)
+    base = apply(T_TRUE, camera)
+    sigma = np.full_like(camera, 0.0004)
+    fit = solve_registration(camera, base, sigma, prior)
+    moved_mm, turned_deg = correction(T_TRUE, fit.T_base_camera, base)
+    # At the pairs, to a twentieth of a millimetre; the camera's turn about the sweep's own
+    # line is held by the prior too, so its angle comes back to within a degree.
+    assert moved_mm < 0.05 and turned_deg < 1.0
+    assert fit.rms_mm < 0.05 and fit.inlier_count == 40
+
+
+def test_noise_and_outliers():
+    """Sightings with their stated noise and a fifth of them wrong by 20-40 mm (another
+    instrument's end): the wrong ones are dropped, the estimate is within a millimetre of
+    the truth where the tool worked, and its stated 1-sigma there is honest."""
+    rng = np.random.default_rng(1)
+    reg = OnlineRegistration(perturb(T_TRUE, 5.0, 10.0, rng, length_unit="m"))
+    camera = _path_camera_m(80, rng)
+    base = apply(T_TRUE, camera)
+    seen = _noisy(reg, camera, rng)
+    wrong = rng.random(80) < 0.2
+    seen[wrong] += rng.normal(size=(wrong.sum(), 3)) * 0.03 / math.sqrt(3)
+    sigma = np.array([reg.sigma_camera_m(c) for c in seen])
+    fit = solve_registration(seen, base, sigma, reg.prior)
+    assert not np.any(fit.inliers[wrong] & (fit.residuals_mm[wrong] > 10.0))
+    assert fit.inliers[~wrong].mean() > 0.95
+    moved_mm, _ = correction(T_TRUE, fit.T_base_camera, base)
+    assert moved_mm < 1.0
+    assert fit.sigma_mm(base) < 1.0
+
+
+def test_a_straight_sweep_leaves_the_rotation_about_it_to_the_prior():
+    """Collinear pairs cannot say how the camera turns about their line: the estimate's
+    1-sigma stays small on the line and large off it (not well conditioned there)."""
+    rng = np.random.default_rng(2)
+    prior = perturb(T_TRUE, 3.0, 5.0, rng, length_unit="m")
+    s = np.linspace(0, 1, 30)[:, None]
+    camera = np.array([-0.02, 0.0, 0.095]) + s * np.array([0.04, 0.0, 0.0])
+    base = apply(T_TRUE, camera)
+    fit = solve_registration(camera, base, np.full_like(camera, 0.0004), prior)
+    on_line = fit.sigma_mm(base)
+    off_line = fit.sigma_mm(apply(T_TRUE, np.array([[0.0, 0.03, 0.095]])))
+    assert on_line < 0.5
+    assert off_line > 2.0 * on_line
+
+
+def test_online_estimate_is_accepted_once_conditioned_and_skips_redundant_pairs():
+    rng = np.random.default_rng(3)
+    prior = perturb(T_TRUE, 5.0, 10.0, rng, length_unit="m")
+    reg = OnlineRegistration(prior)
+    # A resting tool: the same point again and again adds a pair every min_interval_s.
+    rest = np.array([0.0, 0.0, 0.095])
+    kept = [reg.add(rest, apply(T_TRUE, rest), t) for t in np.arange(0.0, 2.0, 0.1)]
+    assert sum(kept) == 10
+    camera = _path_camera_m(60, rng)
+    updates = []
+    for i, (c, b) in enumerate(zip(_noisy(reg, camera, rng), apply(T_TRUE, camera),
+                                   strict=True)):
+        reg.add(c, b, 2.0 + 0.1 * i)
+        update = reg.update(2.0 + 0.1 * i)
+        if update is not None:
+            updates.append(update)
+    assert updates and updates[-1].accepted and reg.estimated
+    assert updates[0].correction_mm > 5.0  # the first accepted estimate corrects the prior
+    moved_mm, _ = correction(T_TRUE, reg.T_base_camera, apply(T_TRUE, camera))
+    assert moved_mm < 1.5
+    assert set(updates[-1].as_dict()) >= {"rms_mm", "correction_mm", "correction_deg", "pairs"}
+
+
+def test_the_estimate_follows_a_scope_that_moves():
+    rng = np.random.default_rng(4)
+    reg = OnlineRegistration(T_TRUE)
+    camera = _path_camera_m(60, rng)
+    for i, c in enumerate(camera):
+        reg.add(c, apply(T_TRUE, c), 0.1 * i)
+        reg.update(0.1 * i)
+    assert reg.estimated
+    # The scope slides 8 mm sideways and 4 mm in (unannounced): the newest pairs disagree.
+    T_moved = T_TRUE @ make_transform(np.eye(3), [0.008, 0.0, 0.004])
+    moved_seen = False
+    for i, c in enumerate(_path_camera_m(60, rng)[::-1]):
+        reg.add(c, apply(T_moved, c), 10.0 + 0.1 * i)
+        update = reg.update(10.0 + 0.1 * i)
+        moved_seen |= bool(update is not None and update.scope_moved)
+    assert moved_seen
+    error_mm, _ = correction(T_moved, reg.T_base_camera, apply(T_moved, camera))
+    assert error_mm < 1.5
+    # A known move (the ECM's measured_cp) is followed at once, pairs and all.
+    step = make_transform(np.eye(3), [0.0, -0.005, 0.0])
+    reg.camera_moved(step)
+    error_mm, _ = correction(T_moved @ step, reg.T_base_camera, apply(T_moved, camera))
+    assert error_mm < 1.5
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.0, 8.0), st.floats(0.0, 15.0), st.integers(0, 10_000))
+def test_property_the_fit_is_never_worse_than_the_prior_at_the_pairs(deg, mm, seed):
+    rng = np.random.default_rng(seed)
+    prior = perturb(T_TRUE, deg, mm, rng, length_unit="m")
+    reg = OnlineRegistration(prior)
+    camera = _path_camera_m(30, rng)
+    base = apply(T_TRUE, camera)
+    seen = _noisy(reg, camera, rng)
+    fit = solve_registration(seen, base, np.array([reg.sigma_camera_m(c) for c in seen]), prior)
+    before, _ = correction(T_TRUE, prior, base)
+    after, _ = correction(T_TRUE, fit.T_base_camera, base)
+    assert after <= max(before, 2.0)  # noise allows up to 2 mm where the prior was exact
+    assert np.isfinite(fit.covariance).all()
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="as many"):
+        solve_registration(np.zeros((3, 3)), np.zeros((2, 3)), np.ones((3, 3)), T_TRUE)
+    with pytest.raises(ValueError, match="finite"):
+        solve_registration(np.full((3, 3), np.nan), np.zeros((3, 3)), np.ones((3, 3)), T_TRUE)
+    with pytest.raises(ValueError, match="min_pairs"):
+        RegistrationParams(min_pairs=2)
+    reg = OnlineRegistration(T_TRUE)
+    with pytest.raises(ValueError, match="in front"):
+        reg.add(np.array([0.0, 0.0, -0.1]), np.zeros(3), 0.0)
+    assert reg.update(0.0) is None  # no pairs: nothing to solve
+    fit = solve_registration(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), T_TRUE)
+    assert np.allclose(fit.T_base_camera, T_TRUE) and fit.pairs == 0
