@@ -222,14 +222,15 @@ def cmd_bench_suction(args: argparse.Namespace) -> int:
     modes = ["paper", "closed-loop"] if args.mode == "both" else [args.mode]
     error_deg, error_mm = _calibration_error(args.calibration_error)
     base = dataclasses.replace(BENCH_CONFIG, depth=args.depth, calibration_error_deg=error_deg,
-                               calibration_error_mm=error_mm)
+                               calibration_error_mm=error_mm, registration=args.registration)
     with Progress("bench suction", args.trials * len(modes) * len(INJECTIONS),
                   unit="trials") as bar:
         result = run_suction_benchmark(args.trials, modes, base=base,
                                        on_trial=lambda *_: bar.advance(),
                                        workers=_workers(args.workers))
     print(f"Suction trials in the simulated cavity, {args.trials} a point and mode, depth "
-          f"{args.depth}, calibration error {error_deg:g} deg / {error_mm:g} mm, mean +- sd "
+          f"{args.depth}, calibration error {error_deg:g} deg / {error_mm:g} mm, registration "
+          f"{args.registration}, mean +- sd "
           f"({result['seconds']:.0f} s)")
     print(table(result["rows"]))
     if args.json:
@@ -288,6 +289,7 @@ def _calibration_error(text: str) -> tuple[float, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from core.autonomy import REGISTRATIONS
     from sim.clips import CLIP_NAMES
     from sim.world import DEPTH_SOURCES
 
@@ -392,6 +394,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench_suction.add_argument("--calibration-error", default="0,0", metavar="DEG,MM",
                                help="a deliberate error in the camera-to-arm registration "
                                "(default 0,0)")
+    bench_suction.add_argument("--registration", choices=REGISTRATIONS, default="online",
+                               help="the camera-to-arm transform estimated from the tool seen "
+                               "in the image, the calibration its prior (default), or fixed "
+                               "as the calibration has it")
     bench_suction.add_argument("--json", action="store_true", help="end with one JSON line")
     bench_suction.add_argument("--workers", type=int, help="run N trials at once on a local "
                                "Ray (clearfield sweep's machinery); default: in this process")

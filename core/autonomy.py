@@ -118,8 +118,10 @@ class LoopEvent:
     """Something the loop did, for the record: what, when (loop clock) and the details.
 
     Kinds: reference, proposal, skipped, declined, execute, executed, abort, fault, valve,
-    rested, stop, registration (an online solve: its residual and correction), registration
-    hold (an execution stopped: the estimate moved its goals by more than the limit).
+    rested, stop, registration (an online solve: its residual and correction),
+    registration_hold (an execution stopped: the estimate moved its goals by more than the
+    limit), scope_moved (the estimate found the scope elsewhere; the closed loop's reference
+    follows).
     """
 
     kind: str
@@ -194,6 +196,7 @@ class LoopMetrics:
     path_length_mm: float = 0.0
     aborted: bool = False
     faults: int = 0
+    registration_holds: int = 0  # executions stopped because the registration moved
 
 
 @dataclass
@@ -204,6 +207,39 @@ class _Reference:
     hidden: np.ndarray
     depth_mm: np.ndarray | None
     small: dict = field(default_factory=dict)
+
+    def moved(self, camera, T_new_old: np.ndarray) -> _Reference:  # noqa: N803
+        """The same tissue seen from a scope that has moved (`T_new_old` maps the old
+        camera's frame into the new one's, m): each pixel with a depth carried to where the
+        new camera sees it, nearest first; what the old view did not see is unknown (NaN
+        depth) and hidden."""
+        if self.depth_mm is None:
+            return _Reference(self.image, self.hidden, None)
+        h, w = self.depth_mm.shape
+        rows, cols = np.nonzero(np.isfinite(self.depth_mm))
+        z = self.depth_mm[rows, cols].astype(np.float64)
+        K = camera.K
+        points = np.stack([(cols - K[0, 2]) / K[0, 0] * z, (rows - K[1, 2]) / K[1, 1] * z, z], 1)
+        moved = apply(T_new_old, points / 1000.0) * 1000.0
+        ok = moved[:, 2] > 1.0
+        u = np.round(K[0, 0] * moved[ok, 0] / moved[ok, 2] + K[0, 2]).astype(int)
+        v = np.round(K[1, 1] * moved[ok, 1] / moved[ok, 2] + K[1, 2]).astype(int)
+        zs, src_r, src_c = moved[ok, 2], rows[ok], cols[ok]
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        order = np.argsort(-zs[inside])  # far first, so that the nearest is written last
+        u, v = u[inside][order], v[inside][order]
+        depth = np.full((h, w), np.nan, np.float32)
+        depth[v, u] = zs[inside][order]
+        image = np.zeros_like(self.image)
+        image[v, u] = self.image[src_r[inside][order], src_c[inside][order]]
+        hidden = np.ones((h, w), bool)
+        hidden[v, u] = self.hidden[src_r[inside][order], src_c[inside][order]]
+        # Forward warping leaves pinholes where the new view is denser: closed from around.
+        holes = ~np.isfinite(depth)
+        if holes.any():
+            filled = cv2.dilate(np.nan_to_num(depth, nan=0.0), np.ones((3, 3), np.uint8))
+            depth = np.where(holes & (filled > 0), filled, depth)
+        return _Reference(image, hidden, depth)
 
 
 class AutonomyLoop:
@@ -251,6 +287,9 @@ class AutonomyLoop:
             self.registration = OnlineRegistration(calibration.T_base_camera,
                                                    config.registration_params)
         self._last_track_s = -np.inf
+        self._moved_from: np.ndarray | None = None  # the registration before a scope move
+        # The newest sighting of the tool: (frame time s, tip in the base frame m, confidence).
+        self.sighting: tuple[float, np.ndarray, float] | None = None
         self.phase = Phase.DETECTING
         self.proposal: Proposal | None = None
         self.controller: TrajectoryController | None = None
@@ -264,6 +303,7 @@ class AutonomyLoop:
         self.reference: _Reference | None = None
         self._ids = itertools.count(1)
         self._veto_until_s = -np.inf
+        self._offer_closed_s = -np.inf  # when the last proposal was executed, vetoed or dropped
         self._last_step_s: float | None = None
         self._last_frame_s: float | None = None
         self._last_see_s = 0.0  # how long the last step spent on its frame (wall clock)
@@ -431,7 +471,7 @@ class AutonomyLoop:
 
     def _end_execution(self, now: float) -> None:
         self.metrics.path_length_mm += 1000.0 * self.controller.path_length_m
-        self.metrics.execute_end_s = now
+        self.metrics.execute_end_s = self._offer_closed_s = now
         self.phase = Phase.HOLDING if self.config.mode == "paper" else Phase.DETECTING
         self.proposal = None
 
@@ -484,11 +524,13 @@ class AutonomyLoop:
             self.proposal = None
             self.phase = Phase.DETECTING
             self._veto_until_s = now + self.config.veto_cooldown_s
+            self._offer_closed_s = now
 
     def _decline(self, reason: str, now: float) -> None:
         self._emit("declined", now, proposal_id=self.proposal.id, reason=reason)
         self.proposal = None
         self.phase = Phase.DETECTING
+        self._offer_closed_s = now
 
     # -- internals: perception ------------------------------------------------------------
     def _see(self, frame: Frame, now: float) -> None:
@@ -525,8 +567,12 @@ class AutonomyLoop:
         up_mm = tip_mm + 20.0 * (rcm_mm - tip_mm) / max(np.linalg.norm(rcm_mm - tip_mm), 1e-6)
         seen = locate_tool(frame.image, frame.right, self.camera, self.calibration.baseline_mm,
                            tip_mm, up_mm, self.config.tool)
-        if (not seen.found or seen.occluded
-                or seen.confidence < self.config.min_track_confidence):
+        if not seen.found:
+            return
+        # The tool where the camera sees it, in the base frame (as the loop registers now).
+        self.sighting = (frame.time_s, apply(self.T_base_camera, seen.tip_camera_mm / 1000.0),
+                         seen.confidence)
+        if seen.occluded or seen.confidence < self.config.min_track_confidence:
             return
         registration = self.registration
         registration.add(seen.tip_camera_mm / 1000.0, tip_base, frame.time_s, seen.confidence)
@@ -538,9 +584,19 @@ class AutonomyLoop:
         if update is None:
             return
         self._emit("registration", now, **update.as_dict())
+        if update.scope_moved and self._moved_from is None:
+            self._moved_from = before  # the scope moved: where it was, until it is found
         if not update.accepted:
             return
         self._T_camera_base = invert(registration.T_base_camera)
+        if self._moved_from is not None:
+            # The closed loop's view before the bleed, carried to where the scope is now.
+            T_new_old = self._T_camera_base @ self._moved_from
+            if self.reference is not None:
+                self.reference = self.reference.moved(self.camera, T_new_old)
+            moved_mm, _ = correction(self._moved_from, registration.T_base_camera)
+            self._emit("scope_moved", now, moved_mm=round(moved_mm, 2))
+            self._moved_from = None
         if goals is None:
             return
         moved_mm, turned_deg = correction(before, registration.T_base_camera, goals)
@@ -552,7 +608,8 @@ class AutonomyLoop:
         if self.phase is Phase.EXECUTING:
             self._halt(now)  # first: the arm stops where it is
             self.phase = Phase.DETECTING
-            self._emit("registration hold", now, reason=reason, correction_mm=moved_mm,
+            self.metrics.registration_holds += 1
+            self._emit("registration_hold", now, reason=reason, correction_mm=moved_mm,
                        correction_deg=turned_deg)
         elif self.phase is Phase.PROPOSED:
             self._decline(reason, now)
@@ -563,11 +620,12 @@ class AutonomyLoop:
         self.last_result = result
         if self.phase is not Phase.DETECTING or now < self._veto_until_s:
             return
-        if self.config.mode == "closed-loop" and self.metrics.executions > 0:
-            # After its first trajectory the closed loop waits revisit_after_s, then plans
-            # over all the blood still lying there (flowing or not), falling back to the
-            # flowing region's own trajectory.
-            if now - (self.metrics.execute_end_s or 0.0) < self.config.revisit_after_s:
+        if self.config.mode == "closed-loop" and self.metrics.proposals > 0:
+            # Once blood has been seen flowing and a trajectory offered (executed, vetoed or
+            # left to expire), the closed loop waits revisit_after_s after it, then plans
+            # over all the blood still lying there, flowing or not: blood that has stopped
+            # is still the surgeon's target. It falls back to the flowing region's own.
+            if now - self._offer_closed_s < self.config.revisit_after_s:
                 return
             self._propose_residual(result, frame, ignore, now)
         if self.phase is Phase.DETECTING and result.ready:

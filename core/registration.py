@@ -350,6 +350,18 @@ class OnlineRegistration:
         self._prior_for_solve = self._prior_for_solve @ T_old_new
         self._pairs.camera_m = collections.deque(apply(T_new_old, c) for c in self._pairs.camera_m)
 
+    def summary(self, now_s: float) -> dict:
+        """What a surgeon is shown: where the transform in use comes from ("prior": the
+        calibration file; "estimated"), the newest solve's residual, pairs and 1-sigma, how
+        long ago it was, and its correction."""
+        last = self.last
+        return {"source": "estimated" if self.estimated else "prior", "pairs": self.pairs,
+                "rms_mm": None if last is None else round(last.rms_mm, 2),
+                "sigma_mm": None if last is None else round(last.sigma_mm, 2),
+                "correction_mm": None if last is None else round(last.correction_mm, 2),
+                "correction_deg": None if last is None else round(last.correction_deg, 2),
+                "age_s": None if last is None else round(max(0.0, now_s - last.time_s), 1)}
+
     def work_points_base_m(self) -> np.ndarray:
         """Where the tool has been lately (the newest pairs' tips), base frame, m."""
         _, base, _ = self._pairs.arrays()

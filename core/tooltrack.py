@@ -310,7 +310,9 @@ def _best_line(pts: np.ndarray, tip0: np.ndarray, axis0: np.ndarray, width0: flo
     predicted tip, its unit axis) or None."""
     if len(pts) < 6:
         return None
-    angles = np.radians(np.linspace(-max_angle_deg, max_angle_deg, 41))
+    if len(pts) > 4000:  # a few thousand pixels place a band as well as all of them
+        pts = pts[::int(math.ceil(len(pts) / 4000))]
+    angles = np.radians(np.linspace(-max_angle_deg, max_angle_deg, 21))
     c, s = np.cos(angles), np.sin(angles)
     axes = np.stack([c * axis0[0] - s * axis0[1], s * axis0[0] + c * axis0[1]], axis=1)
     normals = np.stack([axes[:, 1], -axes[:, 0]], axis=1)

@@ -121,6 +121,26 @@ def _cast(camera: Camera, terrain_mm: np.ndarray, cell_mm: float, iterations: in
     return View(camera, grid_rc, depth.astype(np.float32), (k.fx / depth).astype(np.float32))
 
 
+def _clip_segment(p0: np.ndarray, p1: np.ndarray, shape: tuple[int, int], margin: float
+                  ) -> tuple[float, float] | None:
+    """The parameters (t0, t1) in [0, 1] of the part of the segment p0 -> p1 ((row, col) px)
+    inside the image grown by `margin` px (Liang-Barsky), or None when none is."""
+    t0, t1 = 0.0, 1.0
+    d = p1 - p0
+    for axis, size in ((0, shape[0]), (1, shape[1])):
+        for p, q in ((-d[axis], p0[axis] + margin), (d[axis], size - 1 + margin - p0[axis])):
+            if abs(p) < 1e-12:
+                if q < 0:
+                    return None
+                continue
+            t = q / p
+            if p < 0:
+                t0 = max(t0, t)
+            else:
+                t1 = min(t1, t)
+    return (t0, t1) if t0 < t1 else None
+
+
 class Endoscope:
     """Renders a scene's fluid state as the scope sees it; static layers prepared once.
 
@@ -151,6 +171,21 @@ class Endoscope:
         self._rng_texture = np.random.default_rng([seed, 31])
         self._static = {}
         self._layers = self._texture_layers(rng, height, width)
+        self._prepare(self.left)
+
+    def move(self, offset_mm) -> None:
+        """Move the scope by (dx, dy, dz) mm in the world, still looking straight down (a
+        lab moves the ECM between and during trials): both views are cast again."""
+        offset = np.asarray(offset_mm, float).reshape(3)
+        if not np.all(np.isfinite(offset)):
+            raise ValueError(f"a scope move is a finite (dx, dy, dz) in mm, got {offset_mm!r}")
+        position = np.asarray(self.left.camera.position_mm, float) + offset
+        self._static.pop(id(self.left), None)
+        if self._right is not None:
+            self._static.pop(id(self._right), None)
+        camera = Camera(self.intrinsics, tuple(float(p) for p in position))
+        self.left = _cast(camera, self.terrain_mm, self.scene.cell_mm)
+        self._right = None
         self._prepare(self.left)
 
     @property
@@ -258,6 +293,17 @@ class Endoscope:
             a, b = (cut, b) if a[2] < near else (a, cut)
         ends = [np.array([k.fy * p[1] / p[2] + k.cy, k.fx * p[0] / p[2] + k.cx]) for p in (a, b)]
         halves = (radius_mm * k.fx / a[2], radius_mm * k.fx / b[2])  # perspective: wider nearer
+        # Only the part of the segment near the image is drawn: clipped in the image, where
+        # its inverse depth, and so its width, varies linearly (a shaft entering from near
+        # the lens would otherwise spread its window over the whole frame).
+        clipped = _clip_segment(ends[0], ends[1], (k.height, k.width), margin=40.0)
+        if clipped is None:
+            return None
+        (t0, t1) = clipped
+        d = ends[1] - ends[0]
+        ends = [ends[0] + t0 * d, ends[0] + t1 * d]
+        span = halves[1] - halves[0]
+        halves = (halves[0] + t0 * span, halves[0] + t1 * span)
         half = max(halves)
         lo = np.floor(np.minimum(*ends) - half - 2).astype(int)
         hi = np.ceil(np.maximum(*ends) + half + 3).astype(int)

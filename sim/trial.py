@@ -26,10 +26,13 @@ from core.autonomy import (
     Registration,
     auto_approve,
 )
+from core.registration import correction
 from sim.field import SurgicalField
 from sim.world import DEPTH_SOURCES, TICK_S, DepthName, SimWorld
 
 __all__ = ["Decision", "Proposal", "Trial", "TrialConfig", "TrialMetrics", "auto_approve"]
+
+REGISTRATION_WITHIN_MM = 1.5  # issue 20: the estimate this close within 10 s of executing
 
 
 @dataclass(frozen=True)
@@ -57,6 +60,10 @@ class TrialConfig:
     # "online": T_base_camera estimated from the tool seen in the image (the calibration its
     # prior, the paper's Sec. V-B); "fixed": the calibration as it is.
     registration: Registration = "online"
+    # The scope moved mid-trial (a lab moves the ECM): by scope_move_mm (dx, dy, dz, world
+    # mm) at scope_move_s; the calibration the loop was given does not know.
+    scope_move_s: float | None = None
+    scope_move_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     probe_depth_mm: float | None = None  # None: the paper's 5 mm (paper), none (closed loop)
     clearance_mm: float = 1.0  # closed loop: goals this far above the tissue seen before
     tool_margin_px: float = 8.0  # widening of the projected tool mask
@@ -92,6 +99,9 @@ class TrialConfig:
         if self.rest_world_mm is not None and len(self.rest_world_mm) != 3:
             raise ValueError(f"rest_world_mm must be (x, y, z) in world mm, got "
                              f"{self.rest_world_mm!r}")
+        if len(self.scope_move_mm) != 3 or not all(np.isfinite(self.scope_move_mm)):
+            raise ValueError(f"scope_move_mm must be (dx, dy, dz) in mm, got "
+                             f"{self.scope_move_mm!r}")
         if not 0 < self.clear_fraction < 1:
             raise ValueError(f"clear_fraction must lie in (0, 1), got {self.clear_fraction}")
 
@@ -114,6 +124,12 @@ class TrialMetrics:
     fault: str | None = None
     end_reason: str = ""
     end_s: float = 0.0
+    # The registration the loop lifts with against the simulator's truth, at the tool's tip:
+    # at the end, and how long after the first execution began it first came within 1.5 mm.
+    registration_error_mm: float = 0.0
+    registration_error_deg: float = 0.0
+    registration_within_s: float | None = None
+    registration_holds: int = 0
 
     @property
     def liquid_suctioned_pct(self) -> float:
@@ -145,7 +161,11 @@ class TrialMetrics:
                 "path_length_mm": self.path_length_mm, "executions": self.executions,
                 "injected_ml": self.injected_ml, "removed_ml": self.removed_ml,
                 "remaining_ml": self.remaining_ml, "aborted": self.aborted,
-                "fault": self.fault, "end_reason": self.end_reason, "duration_s": self.end_s}
+                "fault": self.fault, "end_reason": self.end_reason, "duration_s": self.end_s,
+                "registration_error_mm": self.registration_error_mm,
+                "registration_error_deg": self.registration_error_deg,
+                "registration_within_s": self.registration_within_s,
+                "registration_holds": self.registration_holds}
 
 
 class Trial:
@@ -183,6 +203,7 @@ class Trial:
                                  hook=hook)
         self.metrics = TrialMetrics()
         self._idle_since: float | None = None
+        self._scope_moved = False
         self._progress_ml, self._progress_s = 0.0, 0.0
         # The first frame is taken before any blood has flowed: the closed loop's reference.
         w.expose_if_due()
@@ -242,6 +263,11 @@ class Trial:
         """One 10 ms step: the world's physics and camera, then the loop."""
         if self.done:
             return
+        cfg = self.config
+        if cfg.scope_move_s is not None and not self._scope_moved \
+                and self.time_s >= cfg.scope_move_s - 1e-9:
+            self._scope_moved = True
+            self.field.endoscope.move(cfg.scope_move_mm)
         # The paper's trial detects no more once it has executed: no frames to take then.
         self.world.advance(TICK_S, expose=self.config.render_always
                            or self.phase is not Phase.HOLDING)
@@ -265,6 +291,14 @@ class Trial:
                                                          lm.execute_end_s)
         m.executions, m.path_length_mm, m.aborted = lm.executions, lm.path_length_mm, lm.aborted
         m.fault = self.loop.fault
+        if self.loop.T_base_camera is not None:
+            tip = self.world.psm.measured_cp()[:3, 3][None]
+            m.registration_error_mm, m.registration_error_deg = correction(
+                self.world.T_base_camera_true, self.loop.T_base_camera, tip)
+            if (m.registration_within_s is None and lm.execute_start_s is not None
+                    and m.registration_error_mm < REGISTRATION_WITHIN_MM):
+                m.registration_within_s = max(0.0, self.time_s - lm.execute_start_s)
+        m.registration_holds = lm.registration_holds
 
     def abort(self) -> bool:
         """Stop the arm now (within this tick) and end the execution."""
@@ -285,10 +319,13 @@ class Trial:
             self._idle_since = None
             return None
         if cfg.mode == "closed-loop":
+            # The closed loop does not settle while the cavity holds blood: it ends clear, or
+            # stalled (no progress for stall_s while nothing waits for a decision).
             if fluid.present_ml < cfg.clear_fraction * cfg.injected_ml:
                 return f"clear: under {100 * cfg.clear_fraction:g} % of the liquid is left"
             if self._stalled():
                 return f"stalled: no progress for {cfg.stall_s:g} s"
+            return None
         if self.phase in (Phase.EXECUTING, Phase.PROPOSED) or self.loop.resting:
             self._idle_since = None
             return None
@@ -302,7 +339,8 @@ class Trial:
         """Closed loop: `stall_s` have passed without the suction removing another 0.25 % of
         the injected volume; what is left is out of the detector's or the tool's reach."""
         removed = self.field.fluid.removed_ml
-        if removed - self._progress_ml >= 0.0025 * self.config.injected_ml:
+        if (removed - self._progress_ml >= 0.0025 * self.config.injected_ml
+                or self.phase is Phase.PROPOSED):  # a surgeon deciding is not a stall
             self._progress_ml, self._progress_s = removed, self.time_s
         return self.time_s - self._progress_s > self.config.stall_s
 

@@ -203,9 +203,7 @@ class SimWorld:
         """Camera pose in the base frame (m) as the loop believes it, and the workspace: the
         cavity inside its walls (6 mm from the border), from 60 mm above the floor to
         10 mm below it."""
-        T_world_camera_m = self.field.endoscope.left.camera.T_world_camera.copy()
-        T_world_camera_m[:3, 3] /= 1000.0
-        T_base_camera = self.T_base_world_m @ T_world_camera_m
+        T_base_camera = self.T_base_camera_true
         if error_deg or error_mm:
             rng = np.random.default_rng([seed, 53])
             T_base_camera = perturb(T_base_camera, error_deg, error_mm, rng, length_unit="m")
@@ -219,6 +217,13 @@ class SimWorld:
                            endoscope.intrinsics.height, T_base_camera,
                            tuple(base.min(axis=0)), tuple(base.max(axis=0)),
                            endoscope.baseline_mm)
+
+    @property
+    def T_base_camera_true(self) -> np.ndarray:  # noqa: N802
+        """The camera's true pose in the base frame, m (the loop's may be off: benchmarks)."""
+        T_world_camera_m = self.field.endoscope.left.camera.T_world_camera.copy()
+        T_world_camera_m[:3, 3] /= 1000.0
+        return self.T_base_world_m @ T_world_camera_m
 
     def place_tip(self, world_mm) -> None:
         """Put the tip at a world point before the trial starts (the set-up, not the loop)."""

@@ -225,10 +225,20 @@ function showState(state) {
     $("fig-arm").textContent = state.fault ? `held: ${state.fault}` : "none connected (advisory)";
   }
   if (state.fault && arm) $("fig-arm").textContent += ` — held: ${state.fault}`;
+  $("fig-registration").textContent = registrationText(state.registration);
   if (trial) {
     $("fig-trial").textContent = `${trial.id} · ${trial.mode} · ${session && session.kind === "video" ? "advisory" : trial.injection} · ${trial.status} · t = ${trial.time_s.toFixed(1)} s`;
   }
   if (state.last_event && state.last_event > ui.lastEvent) loadEvents();
+}
+
+// The camera-to-arm registration: the calibration file's (prior) or estimated from the tool.
+function registrationText(r) {
+  if (!r) return "–";
+  if (r.mode === "fixed") return "fixed: the calibration file's";
+  const source = r.source === "estimated" ? "estimated from the tool" : "calibration file (prior)";
+  if (r.rms_mm === null || r.rms_mm === undefined) return `${source} · ${r.pairs} pairs`;
+  return `${source} · ${r.rms_mm.toFixed(1)} mm RMS · ${r.pairs} pairs · ±${r.sigma_mm.toFixed(1)} mm · ${r.age_s.toFixed(1)} s ago`;
 }
 
 async function loadEvents() {

@@ -21,7 +21,8 @@ PAPER_TABLE_I = {"top-left": (96.7, 4.1, 45.3), "top-right": (93.6, 2.6, 47.4),
 # 640x480 (PipelineConfig.work_width), for a quarter of the rendering.
 BENCH_CONFIG = TrialConfig(width=320, height=240, pipeline=PipelineConfig())
 COLUMNS = ("liquid_suctioned_pct", "liquid_remaining_pct", "time_to_react_s", "time_to_execute_s",
-           "max_penetration_mm", "path_length_mm")
+           "max_penetration_mm", "path_length_mm", "registration_error_mm",
+           "registration_within_s")
 
 
 def _changes(base: TrialConfig) -> dict:
@@ -94,6 +95,7 @@ def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfi
                 if on_trial and done is None:
                     on_trial(mode, injection, seed, metrics)
             row = {"injection": injection, "mode": mode, "depth": base.depth,
+                   "registration": base.registration,
                    "calibration_error_deg": base.calibration_error_deg,
                    "calibration_error_mm": base.calibration_error_mm, "trials": trials}
             for column in COLUMNS:
@@ -103,6 +105,9 @@ def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfi
             row["reacted"] = sum(r["time_to_react_s"] is not None for r in runs)
             row["min_suctioned_pct"] = min(r["liquid_suctioned_pct"] for r in runs)
             row["max_penetration_mm_max"] = max(r["max_penetration_mm"] for r in runs)
+            within = [r["registration_within_s"] for r in runs]
+            row["registration_within_s_max"] = (None if any(w is None for w in within)
+                                                else max(within))
             rows.append(row)
     return {"rows": rows, "trials": every, "seconds": time.perf_counter() - tic}
 
@@ -115,8 +120,8 @@ def _cell(row: dict, column: str, fmt: str) -> str:
 def table(rows: list[dict]) -> str:
     """Table I of the paper beside ClearField's, per injection point and mode."""
     lines = [f"{'injection':>13} {'mode':>11} {'depth':>6} | {'suctioned %':>15} {'min %':>6} "
-             f"{'left %':>6} {'react s':>13} {'execute s':>13} {'penetr. mm':>13} {'max':>5} | "
-             f"paper: {'%':>5} {'react':>6} {'execute':>7}"]
+             f"{'left %':>6} {'react s':>13} {'execute s':>13} {'penetr. mm':>13} {'max':>5} "
+             f"{'reg. err mm':>13} | paper: {'%':>5} {'react':>6} {'execute':>7}"]
     for row in rows:
         paper = PAPER_TABLE_I[row["injection"]]
         lines.append(f"{row['injection']:>13} {row['mode']:>11} {row['depth']:>6} | "
@@ -126,6 +131,7 @@ def table(rows: list[dict]) -> str:
                      f"{_cell(row, 'time_to_react_s', '4.1f'):>13} "
                      f"{_cell(row, 'time_to_execute_s', '4.1f'):>13} "
                      f"{_cell(row, 'max_penetration_mm', '4.1f'):>13} "
-                     f"{row['max_penetration_mm_max']:5.2f} | "
+                     f"{row['max_penetration_mm_max']:5.2f} "
+                     f"{_cell(row, 'registration_error_mm', '4.2f'):>13} | "
                      f"       {paper[0]:5.1f} {paper[1]:6.1f} {paper[2]:7.1f}")
     return "\n".join(lines)

@@ -154,6 +154,9 @@ def add_parser(commands) -> None:
     p.add_argument("--master-uri", default=None)
     p.add_argument("--json", action="store_true", help="end with one JSON line")
     p.set_defaults(func=_cmd)
+    from app.ros.register import add_parser as add_register
+
+    add_register(actions)
 
 
 def _cmd(args) -> int:

@@ -51,7 +51,9 @@ class SimRosNode:
 
     def __init__(self, ral, scene: str = "cavity", injection: str = "top-left", seed: int = 0,
                  width: int = 320, height: int = 240, arm_namespace: str = "PSM1",
-                 camera_namespace: str = "endoscope", bleed_after_s: float = 3.0) -> None:
+                 camera_namespace: str = "endoscope", bleed_after_s: float = 3.0,
+                 registration_error: tuple[float, float] = (0.0, 0.0),
+                 scope_move: tuple[float, tuple[float, float, float]] | None = None) -> None:
         from geometry_msgs.msg import PoseStamped
         from sensor_msgs.msg import CameraInfo, Image, JointState
         from std_msgs.msg import Bool, Empty, String
@@ -65,9 +67,15 @@ class SimRosNode:
         self.field = SurgicalField(scene, injection, seed=seed, width=width, height=height,
                                    injection_ml=config.injected_ml,
                                    injection_rate_ml_s=config.injection_rate_ml_s)
+        # The calibration it writes (--registration-out) is off by registration_error (deg,
+        # mm) in a direction drawn from the seed, as a lab's is; the truth stays exact.
         self.world = SimWorld(self.field, config.rcm_world_mm, depth="exact",
+                              calibration_error_deg=registration_error[0],
+                              calibration_error_mm=registration_error[1], calibration_seed=seed,
                               suction_radius_mm=config.suction_radius_mm,
                               suction_rate_ml_s=config.suction_rate_ml_s)
+        self.scope_move = scope_move  # (at s, (dx, dy, dz) mm): the scope moved mid-run
+        self._scope_pending: tuple[float, float, float] | None = None
         self.world.place_tip(config.start_world_mm)
         self.psm = self.world.psm
         # As a real arm: powered off and not homed at start-up; homing brings the tip to
@@ -202,6 +210,9 @@ class SimRosNode:
                     return
                 exposure, self._exposure = self._exposure, None
             try:
+                if self._scope_pending is not None:  # moved on this thread, between renders
+                    offset, self._scope_pending = self._scope_pending, None
+                    self.field.endoscope.move(offset)
                 self._publish_images(*exposure)
             except Exception:  # a camera that died takes the simulator down, said
                 traceback.print_exc()
@@ -242,6 +253,9 @@ class SimRosNode:
                 "bleeding": self.world.clock.now_s() >= self.bleed_after_s,
                 "frames_published": self.frames_published,
                 "frames_dropped": self.frames_dropped, "lag_s": self.lag_s,
+                # For tests and benchmarks only: the camera's true pose in the arm's base
+                # frame (4x4, row-major, m), which the written calibration may miss.
+                "T_base_camera_true": self.world.T_base_camera_true.tolist(),
                 **self.servo_figures()}
 
     def servo_figures(self) -> dict:
@@ -267,6 +281,8 @@ class SimRosNode:
         if world.clock.now_s() >= self.bleed_after_s:
             self.field.advance(TICK_S, sinks)
         self.ticks += 1
+        if self.scope_move is not None and world.clock.now_s() >= self.scope_move[0]:
+            self._scope_pending, self.scope_move = tuple(self.scope_move[1]), None
 
     def run(self, duration_s: float | None = None) -> None:
         camera = threading.Thread(target=self._camera_loop, name="camera", daemon=True)
@@ -338,6 +354,11 @@ def add_parser(sim_commands) -> None:
                    help="stop after this much simulated time (default: until Ctrl-C)")
     p.add_argument("--registration-out", metavar="FILE", help="write the set-up's "
                    "calibration (intrinsics, T_base_camera_m, workspace, baseline) as JSON")
+    p.add_argument("--registration-error", default="0,0", metavar="DEG,MM",
+                   help="the written calibration is off by this much, as a lab's is (the "
+                   "direction from --seed; the ground-truth topic has the truth)")
+    p.add_argument("--scope-move", default=None, metavar="S:DX,DY,DZ",
+                   help="move the endoscope by (dx, dy, dz) mm at S s of simulated time")
     p.add_argument("--master-uri", default=None, help="the ROS master (default: "
                    "$ROS_MASTER_URI, else http://127.0.0.1:11311)")
     p.set_defaults(func=_cmd)
@@ -346,9 +367,12 @@ def add_parser(sim_commands) -> None:
 def _cmd(args) -> int:
     from app.ros.ral import Ral
 
+    error = _registration_error(args.registration_error)
+    move = _scope_move(args.scope_move)
     ral = Ral("clearfield_sim", args.master_uri, anonymous=False)
     node = SimRosNode(ral, args.scene, args.injection, args.seed, args.width, args.height,
-                      args.arm_namespace, args.camera_namespace, args.bleed_after)
+                      args.arm_namespace, args.camera_namespace, args.bleed_after,
+                      registration_error=error, scope_move=move)
     if args.registration_out:
         node.world.calibration.save(args.registration_out)
     print(f"ClearField simulator on ROS: arm {node.arm_ns}, endoscope {node.camera_ns}, "
@@ -362,3 +386,27 @@ def _cmd(args) -> int:
         node.close()
         ral.shutdown("clearfield sim ros stopped")
     return 0
+
+
+def _registration_error(text: str) -> tuple[float, float]:
+    try:
+        deg, mm = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--registration-error is DEG,MM (e.g. 5,10), got {text!r}") from None
+    if not (0 <= deg <= 180 and 0 <= mm < 1000):
+        raise ValueError(f"--registration-error needs 0 <= DEG <= 180 and 0 <= MM, got {text!r}")
+    return deg, mm
+
+
+def _scope_move(text: str | None) -> tuple[float, tuple[float, float, float]] | None:
+    if text is None:
+        return None
+    try:
+        at, offset = text.split(":")
+        dx, dy, dz = (float(v) for v in offset.split(","))
+        at_s = float(at)
+    except ValueError:
+        raise ValueError(f"--scope-move is S:DX,DY,DZ (e.g. 20:5,0,2), got {text!r}") from None
+    if not (at_s >= 0 and all(np.isfinite([dx, dy, dz]))):
+        raise ValueError(f"--scope-move needs S >= 0 and finite mm, got {text!r}")
+    return at_s, (dx, dy, dz)

@@ -41,6 +41,9 @@ EXECUTED_RGB = (255, 220, 40)
 START_RGB = (40, 200, 70)
 END_RGB = (255, 140, 0)
 RCM_RGB = (250, 210, 0)
+TIP_KINEMATICS_RGB = (255, 255, 255)  # the tip where measured_cp puts it
+TIP_SEEN_RGB = (255, 40, 200)  # ... and where the camera sees it (the registration in use)
+SEEN_FOR_S = 0.5  # a sighting older than this is not drawn
 FRUSTUM_RGB = (30, 30, 30)
 SHOWN_PHASES = (Phase.PROPOSED, Phase.EXECUTING)  # phases whose proposal is drawn
 
@@ -233,6 +236,10 @@ class FieldView3D:
             raise ValueError(f"{URDF_PATH} has joints {missing} that the arm does not report")
         self._cfg_order = [JOINT_NAMES.index(n) for n in names]
         self._cfg: np.ndarray | None = None
+        self.tip_kinematics = scene.add_icosphere(f"{root}/tip_kinematics", radius=0.0012,
+                                                  color=TIP_KINEMATICS_RGB)
+        self.tip_seen = scene.add_icosphere(f"{root}/tip_seen", radius=0.0012,
+                                            color=TIP_SEEN_RGB, visible=False)
         self._update_arm(trial)
         self.proposed = self._proposed_group = None
         self._proposal_id: int | None = None
@@ -308,6 +315,15 @@ class FieldView3D:
         if self._cfg is None or not np.array_equal(cfg, self._cfg):
             self.robot.update_cfg(cfg)
             self._cfg = cfg
+        self.tip_kinematics.position = np.asarray(trial.tip_world_mm(), float) / 1000.0
+        # Where the camera sees the tool, lifted with the registration in use: the two
+        # spheres part when the registration is off.
+        sighting = trial.loop.sighting
+        recent = sighting is not None and trial.time_s - sighting[0] <= SEEN_FOR_S
+        if recent:
+            T_world_base = trial.world.T_world_base_m
+            self.tip_seen.position = T_world_base[:3, :3] @ sighting[1] + T_world_base[:3, 3]
+        self.tip_seen.visible = recent
 
     def _update_proposal(self, trial: Trial) -> None:
         proposal = trial.proposal if trial.phase in SHOWN_PHASES else None

@@ -352,7 +352,8 @@ class Supervisor:
         if live is None:
             return {"phase": None, "phase_text": "No trial", "trial": None,
                     "session": None, "last_event": self.last_event_seq, "proposal": None,
-                    "arm": None, "fault": None, "records": self.recorder.status(),
+                    "arm": None, "fault": None, "registration": None,
+                    "records": self.recorder.status(),
                     "figures": None}
         session, wf = live.session, live.workflow
         now = session.time_s
@@ -371,6 +372,7 @@ class Supervisor:
             "proposal": current,
             "arm": live.arm if live.status != "running" else session.arm(),
             "fault": session.loop.fault,
+            "registration": _registration_view(session.loop, now),
             "records": self.recorder.status(),
             "figures": {**session.figures(),
                         "slipped_s": self.slipped_s},  # real time: how far the loop fell behind
@@ -588,3 +590,12 @@ def _stored_trial_view(row: dict) -> dict:
             "created_at": row["created_at"], "ended_at": row["ended_at"], **row["config"],
             "metrics": row["metrics"]}
 
+
+
+def _registration_view(loop, now_s: float) -> dict | None:
+    """The camera-to-arm registration as the dashboard shows it, or None without an arm."""
+    if loop.T_base_camera is None or loop.advisory:
+        return None
+    if loop.registration is None:
+        return {"mode": "fixed", "source": "prior", "pairs": 0}
+    return {"mode": "online", **loop.registration.summary(now_s)}

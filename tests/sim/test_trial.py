@@ -53,6 +53,45 @@ def test_the_tip_rests_where_rest_world_mm_says_after_its_trajectory(make_trial)
     assert np.linalg.norm(trial.tip_world_mm() - rest_mm) <= 2.0  # the controller's reach
 
 
+@pytest.mark.slow
+def test_online_registration_corrects_a_lab_sized_error_before_the_tool_digs(make_trial):
+    """Issue 20's trial: the registration 5 deg / 10 mm off (a lab's). Online, the estimate
+    comes within 1.5 mm of the truth within 10 s of the first execution, the tool presses
+    at most 3 mm into the tissue, and the cavity is cleared; every accepted update and the
+    hold it caused are events with their residual and correction."""
+    config = dataclasses.replace(BENCH_CONFIG, mode="closed-loop", injection="top-left",
+                                 seed=23, calibration_error_deg=5.0, calibration_error_mm=10.0,
+                                 max_duration_s=60.0)
+    trial = make_trial(config)
+    metrics = trial.run()
+    assert metrics.registration_within_s is not None and metrics.registration_within_s <= 10.0
+    assert metrics.registration_error_mm < 1.5, metrics.as_dict()
+    assert metrics.max_penetration_mm <= 3.0, metrics.as_dict()
+    assert metrics.liquid_suctioned_pct >= 97.0, metrics.as_dict()
+    updates = [e for e in trial.loop.events if e.kind == "registration"]
+    assert updates and all({"rms_mm", "correction_mm", "correction_deg"} <= set(e.detail)
+                           for e in updates)
+    assert any(e.detail["accepted"] and e.detail["correction_mm"] > 5.0 for e in updates)
+
+
+@pytest.mark.slow
+def test_blood_that_stopped_flowing_is_still_planned_on_after_the_proposals_went_unseen(
+        make_trial):
+    """Issue 20: the first proposals were not approved (vetoed here; in the app, left to
+    expire) until the bleed had stopped. The closed loop plans over the blood still lying
+    there, and the trial does not end "settled" with the cavity full."""
+    bleed_s = SHORT.injected_ml / SHORT.injection_rate_ml_s
+
+    def late_surgeon(proposal):
+        return Decision.APPROVE if proposal.created_s > bleed_s + 3.0 else Decision.VETO
+
+    trial = make_trial(dataclasses.replace(SHORT, max_duration_s=40.0), late_surgeon)
+    metrics = trial.run()
+    assert metrics.end_reason != "settled"
+    assert metrics.executions >= 1 and metrics.execute_start_s > bleed_s + 3.0
+    assert metrics.liquid_suctioned_pct > 60.0, metrics.as_dict()
+
+
 def test_nothing_moves_the_arm_without_an_approval(make_trial):
     seen = []
 

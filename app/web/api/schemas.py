@@ -116,6 +116,20 @@ class ArmView(_Out):
     joints: list[float]
 
 
+class RegistrationView(_Out):
+    mode: Literal["fixed", "online"] = Field(description="online: estimated from the tool seen "
+                                              "in the image, the calibration its prior")
+    source: Literal["prior", "estimated"] = Field(description="where the transform in use "
+                                                  "comes from")
+    pairs: int = Field(description="sightings of the tool paired with measured_cp, kept")
+    rms_mm: float | None = None
+    sigma_mm: float | None = Field(None, description="the estimate's 1-sigma where the tool "
+                                   "worked")
+    correction_mm: float | None = None
+    correction_deg: float | None = None
+    age_s: float | None = Field(None, description="since the newest solve, session clock")
+
+
 class AbortResult(BaseModel):
     aborted: bool = Field(description="false: nothing was executing (a harmless no-op)")
     detail: str | None = None
@@ -186,6 +200,8 @@ class StateView(_Out):
     proposal: ProposalSummary | None = Field(description="the open or executing proposal")
     arm: ArmView | None
     fault: str | None = Field(description="why the loop holds the arm by itself")
+    registration: RegistrationView | None = Field(None, description="the camera-to-arm "
+                                                  "registration; null without an arm")
     records: RecordsView
     figures: dict[str, Scalar] | None
 
