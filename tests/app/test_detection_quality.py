@@ -1,8 +1,9 @@
 """Issue-level check: on the procedural clips (stains, flicker, a twinkling clamp, sensor
 noise, texture moving with the flow; a renderer of their own, not the benchmark's) the
 default pipeline (learned evidence, never trained on sim.clips) reaches a mean IoU of 0.5,
-its filter helps on the mean and costs at most a hair in any clip, and it beats the paper's threshold evidence; that threshold
-is itself lifted by the filter; the paper's settings with classical flow stay far below.
+its filter helps on the mean and costs at most a hair in any clip, and it beats the paper's
+threshold evidence; that threshold is itself lifted by the filter; the paper's settings with
+classical flow stay far below.
 Seed 9 was used neither for choosing the defaults (seed 5) nor by the benchmark (seed 2)."""
 
 import numpy as np
