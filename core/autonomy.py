@@ -48,7 +48,8 @@ from core.registration import OnlineRegistration, RegistrationParams, correction
 from core.residual import residual_blood
 from core.tooltrack import ToolTrackParams, locate_tool
 
-__all__ = ["MODES", "REGISTRATIONS", "AutonomyLoop", "Decision", "ExecutionHook", "LoopConfig",
+__all__ = ["MODES", "REGISTRATIONS", "RESUMABLE", "AutonomyLoop", "Decision", "ExecutionHook",
+           "FaultCause", "LoopConfig",
            "LoopEvent", "LoopMetrics", "Mode", "Phase", "Proposal", "Registration", "auto_approve",
            "wait"]
 
@@ -70,6 +71,23 @@ class Phase(enum.StrEnum):
     EXECUTING = "EXECUTING"  # the arm follows the approved trajectory
     HOLDING = "HOLDING"  # no more proposals: the paper's single execution is done, or a fault
     DONE = "DONE"  # stopped
+
+
+class FaultCause(enum.StrEnum):
+    """Why the loop held the arm by itself; the text of each fault says more."""
+
+    TICK_GAP = "tick gap"  # the wall clock left too long between control ticks
+    CAMERA_STALL = "camera stall"  # no frame for frame_stall_s while executing
+    STALE_POSE = "stale pose"  # measured_cp too old to servo on
+    ARM = "arm"  # the arm raised, refused, or left ENABLED
+    CONTROL = "control"  # the controller refused a goal (the workspace, the IK)
+    VALVE = "valve"  # the suction valve did not open
+    CAMERA_SIZE = "camera size"  # frames of another size than the calibration's
+
+
+# Holds a surgeon may resume once the cause has cleared; the others need a person at the rig.
+RESUMABLE = (FaultCause.TICK_GAP, FaultCause.CAMERA_STALL, FaultCause.STALE_POSE,
+             FaultCause.ARM, FaultCause.CONTROL)
 
 
 class Decision(enum.Enum):
@@ -151,7 +169,12 @@ class LoopConfig:
     max_depth_mm: float = 200.0
     frame_stall_s: float = 0.2  # executing with no new frame this long: hold
     max_pose_age_s: float = 0.1  # executing on a measured_cp older than this: hold
-    max_tick_gap_s: float = 0.05  # wall clock: a control tick this late: hold
+    # Wall clock: a control tick this late pauses the servo stream (the arm stays at its last
+    # setpoint; the step-limited controller goes on from where the tip is, so nothing jumps)
+    # and the execution goes on, recorded; one later than hold_tick_gap_s holds. 0.2 s is
+    # frame_stall_s: a longer pause would plan on a view the loop treats as stalled.
+    max_tick_gap_s: float = 0.05
+    hold_tick_gap_s: float = 0.2
     # Detect on a thread beside the control ticks (core.perception); None: on a real-time
     # clock, so that the 100 Hz servo stream never waits on a frame, and inline on a
     # stepped one, so that a simulated trial replays exactly.
@@ -171,6 +194,9 @@ class LoopConfig:
         if self.registration not in REGISTRATIONS:
             raise ValueError(f"registration must be one of {', '.join(REGISTRATIONS)}, got "
                              f"{self.registration!r}")
+        if self.hold_tick_gap_s < self.max_tick_gap_s:
+            raise ValueError(f"hold_tick_gap_s ({self.hold_tick_gap_s}) must be at least "
+                             f"max_tick_gap_s ({self.max_tick_gap_s})")
         for name in ("frame_stall_s", "max_pose_age_s", "max_tick_gap_s", "veto_cooldown_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0 s, got {getattr(self, name)}")
@@ -300,6 +326,9 @@ class AutonomyLoop:
         # The newest events (the app records every one through on_event as it comes).
         self.events: collections.deque[LoopEvent] = collections.deque(maxlen=MAX_EVENTS)
         self.fault: str | None = None
+        self.fault_cause: FaultCause | None = None
+        self.interrupted: str | None = None  # why the last execution was stopped, not a fault
+        self._last_gap_s = 0.0
         self.reference: _Reference | None = None
         self._ids = itertools.count(1)
         self._veto_until_s = -np.inf
@@ -346,12 +375,20 @@ class AutonomyLoop:
         now = self.clock.now_s()
         late = self._last_step_s is not None and now - self._last_step_s
         self._last_step_s = now
+        self._last_gap_s = late or 0.0
         if self.phase is Phase.EXECUTING:
-            if self.clock.realtime and late and late > self.config.max_tick_gap_s:
+            c = self.config
+            if self.clock.realtime and late and late > c.hold_tick_gap_s:
                 self._fault(f"control tick {1000 * late:.0f} ms after the last (limit "
-                            f"{1000 * self.config.max_tick_gap_s:.0f} ms; that tick spent "
-                            f"{1000 * self._last_see_s:.0f} ms on its frame)", now)
+                            f"{1000 * c.hold_tick_gap_s:.0f} ms; that tick spent "
+                            f"{1000 * self._last_see_s:.0f} ms on its frame)", now,
+                            FaultCause.TICK_GAP)
             else:
+                if self.clock.realtime and late and late > c.max_tick_gap_s:
+                    # A short gap: the stream paused, the arm stood at its last setpoint;
+                    # the same approved execution goes on from where the tip is.
+                    self._emit("paused", now, gap_ms=round(1000 * late, 1),
+                               limit_ms=1000 * c.hold_tick_gap_s)
                 self._control(now)
         elif self.resting:
             self._rest(now)
@@ -363,7 +400,8 @@ class AutonomyLoop:
         elif (self.phase is Phase.EXECUTING and self._last_frame_s is not None
               and now - self._last_frame_s > self.config.frame_stall_s):
             self._fault(f"no camera frame for {1000 * (now - self._last_frame_s):.0f} ms "
-                        f"(limit {1000 * self.config.frame_stall_s:.0f} ms)", now)
+                        f"(limit {1000 * self.config.frame_stall_s:.0f} ms)", now,
+                        FaultCause.CAMERA_STALL)
         seen = self.perception.poll()
         if seen is not None:
             self._seen(*seen, now)
@@ -392,6 +430,50 @@ class AutonomyLoop:
         self.perception.close()
         self._emit("stop", now, reason=reason)
 
+    def resume_refusal(self) -> str | None:
+        """Why a hold cannot be resumed now, or None when it can: the loop holds on a fault
+        whose cause has cleared (ticks on time, frames arriving, a fresh pose, the arm
+        ENABLED)."""
+        if self.phase is not Phase.HOLDING or self.fault is None:
+            return "the loop is not holding on a fault: nothing to resume"
+        cause, c, now = self.fault_cause, self.config, self.clock.now_s()
+        if cause not in RESUMABLE:
+            return f"a {cause} hold needs a person at the rig: {self.fault}"
+        if cause is FaultCause.TICK_GAP and self._last_gap_s > c.max_tick_gap_s:
+            return (f"control ticks are still late ({1000 * self._last_gap_s:.0f} ms, limit "
+                    f"{1000 * c.max_tick_gap_s:.0f} ms)")
+        if cause is FaultCause.CAMERA_STALL and (
+                self._last_frame_s is None or now - self._last_frame_s > c.frame_stall_s):
+            return "the camera still sends no frames"
+        if self.arm is not None and cause in (FaultCause.STALE_POSE, FaultCause.ARM,
+                                              FaultCause.CONTROL):
+            try:
+                _, measured_s = self.arm.measured_cp()
+                state = self.arm.operating_state()
+            except Exception as error:  # noqa: BLE001 - an arm that raises is not resumed
+                return f"the arm does not answer: {type(error).__name__}: {error}"
+            if now - measured_s > c.max_pose_age_s:
+                return (f"measured_cp is still {1000 * (now - measured_s):.0f} ms old (limit "
+                        f"{1000 * c.max_pose_age_s:.0f} ms)")
+            if str(getattr(state.state, "value", state.state)) != "ENABLED":
+                return f"the arm is {getattr(state.state, 'value', state.state)}, not ENABLED"
+        return None
+
+    def resume(self, by: str) -> str | None:
+        """Leave a hold whose cause has cleared: the loop detects again, and the next
+        trajectory is proposed anew (nothing moves without its approval). Returns why not,
+        or None when it resumed."""
+        refusal = self.resume_refusal()
+        if refusal is not None:
+            return refusal
+        now = self.clock.now_s()
+        cause, fault = self.fault_cause, self.fault
+        self.fault = self.fault_cause = None
+        self.phase = Phase.DETECTING
+        self._veto_until_s = now + self.config.veto_cooldown_s
+        self._emit("resume", now, by=by, cause=str(cause), fault=fault)
+        return None
+
     # -- internals: control ---------------------------------------------------------------
     def _control(self, now: float) -> None:
         try:
@@ -399,15 +481,16 @@ class AutonomyLoop:
             age_s = now - measured_s
             if age_s > self.config.max_pose_age_s:
                 self._fault(f"measured_cp is {1000 * age_s:.0f} ms old (limit "
-                            f"{1000 * self.config.max_pose_age_s:.0f} ms)", now)
+                            f"{1000 * self.config.max_pose_age_s:.0f} ms)", now,
+                            FaultCause.STALE_POSE)
                 return
             running = self.controller.tick()
         except Exception as error:  # noqa: BLE001 - an arm that raises is a fault, held
-            self._fault(f"the arm failed: {type(error).__name__}: {error}", now)
+            self._fault(f"the arm failed: {type(error).__name__}: {error}", now, FaultCause.ARM)
             return
         if not running:
             if self.controller.fault is not None:
-                self._fault(self.controller.fault, now)
+                self._fault(self.controller.fault, now, FaultCause.CONTROL)
             else:
                 self._finish_execution(now)
 
@@ -415,12 +498,13 @@ class AutonomyLoop:
         try:
             running = self.controller.tick()
         except Exception as error:  # noqa: BLE001
-            self._fault(f"the arm failed while resting: {type(error).__name__}: {error}", now)
+            self._fault(f"the arm failed while resting: {type(error).__name__}: {error}", now,
+                        FaultCause.ARM)
             return
         if not running:
             self.resting = False
             if self.controller.fault is not None:
-                self._fault(self.controller.fault, now)
+                self._fault(self.controller.fault, now, FaultCause.CONTROL)
             else:
                 self._emit("rested", now)
 
@@ -448,12 +532,13 @@ class AutonomyLoop:
         self.proposal = None
         return refused
 
-    def _fault(self, reason: str, now: float) -> None:
+    def _fault(self, reason: str, now: float, cause: FaultCause) -> None:
         refused = self._halt(now)  # first: the arm stops
         self.phase = Phase.HOLDING
         self.fault = reason if refused is None else f"{reason}; {refused}"
+        self.fault_cause = cause
         self.metrics.faults += 1
-        self._emit("fault", now, reason=self.fault)
+        self._emit("fault", now, reason=self.fault, cause=str(cause))
 
     def _set_valve(self, is_open: bool, now: float) -> bool:
         if self.valve.is_open == is_open:
@@ -509,13 +594,14 @@ class AutonomyLoop:
                 self._decline(str(error), now)
                 return
             if not self._set_valve(True, now):
-                self._fault("the suction valve did not open", now)
+                self._fault("the suction valve did not open", now, FaultCause.VALVE)
                 return
             if self.resting and self.controller is not None:
                 self.controller.abort()
             self.resting = False
             self.controller = controller
             self.phase = Phase.EXECUTING
+            self.interrupted = None
             self.metrics.executions += 1
             if self.metrics.execute_start_s is None:
                 self.metrics.execute_start_s = now
@@ -536,7 +622,8 @@ class AutonomyLoop:
     def _see(self, frame: Frame, now: float) -> None:
         if frame.shape != self.camera.shape:
             self._fault(f"the camera's frames are {frame.shape[1]}x{frame.shape[0]}, the "
-                        f"calibration's {self.camera.width}x{self.camera.height}", now)
+                        f"calibration's {self.camera.width}x{self.camera.height}", now,
+                        FaultCause.CAMERA_SIZE)
             return
         self.last_frame = frame
         if (self.registration is not None and frame.has_right
@@ -608,6 +695,7 @@ class AutonomyLoop:
         if self.phase is Phase.EXECUTING:
             self._halt(now)  # first: the arm stops where it is
             self.phase = Phase.DETECTING
+            self.interrupted = reason
             self.metrics.registration_holds += 1
             self._emit("registration_hold", now, reason=reason, correction_mm=moved_mm,
                        correction_deg=turned_deg)

@@ -16,6 +16,7 @@ from core import PipelineConfig
 from core.autonomy import (
     MODES,
     REGISTRATIONS,
+    RESUMABLE,
     AutonomyLoop,
     Decision,
     ExecutionHook,
@@ -83,6 +84,9 @@ class TrialConfig:
     stall_s: float = 15.0  # closed loop: give up after this long without progress
     revisit_after_s: float = 1.0  # closed loop: nothing ready this long, plan on residual blood
     render_always: bool = False  # keep taking frames when nothing reads them (a live view)
+    # A fault ends the trial (the benchmark); False: a hold a surgeon may resume waits
+    # (the supervised app), and only one that needs a person at the rig ends it.
+    end_on_resumable_fault: bool = True
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
 
     def __post_init__(self) -> None:
@@ -313,7 +317,8 @@ class Trial:
         cfg, fluid, now = self.config, self.field.fluid, self.time_s
         if now >= cfg.max_duration_s - 1e-9:
             return f"the trial's {cfg.max_duration_s:g} s are over"
-        if self.loop.fault is not None:
+        if self.loop.fault is not None and (cfg.end_on_resumable_fault
+                                            or self.loop.fault_cause not in RESUMABLE):
             return f"fault: {self.loop.fault}"
         if fluid.injected_ml < cfg.injected_ml - 1e-9:
             self._idle_since = None

@@ -226,6 +226,14 @@ function showState(state) {
   }
   if (state.fault && arm) $("fig-arm").textContent += ` — held: ${state.fault}`;
   $("fig-registration").textContent = registrationText(state.registration);
+  // A hold the loop made by itself: Resume once its cause has cleared (the server says).
+  const resume = state.resume;
+  $("resume").hidden = !resume || ui.observer;
+  if (resume) {
+    $("resume").disabled = !resume.possible;
+    $("resume").title = resume.possible ? "Leave the hold: detect again (a new proposal still needs approval)"
+                                        : `Not yet: ${resume.why}`;
+  }
   if (trial) {
     $("fig-trial").textContent = `${trial.id} · ${trial.mode} · ${session && session.kind === "video" ? "advisory" : trial.injection} · ${trial.status} · t = ${trial.time_s.toFixed(1)} s`;
   }
@@ -290,6 +298,13 @@ async function abortArm() {
   } catch (error) { say(error.message, "error"); }
 }
 
+async function resumeHold() {
+  try {
+    const result = await api("POST", "/api/resume");
+    say(`Resumed after: ${result.fault}. Watching for blood; nothing moves without an approval.`, "ok");
+  } catch (error) { say(error.message, "error"); }
+}
+
 async function startTrial(event) {
   event.preventDefault();
   try {
@@ -349,6 +364,7 @@ async function start() {
   $("approve").onclick = () => decide("approve");
   $("veto").onclick = () => decide("veto");
   $("abort").onclick = abortArm;
+  $("resume").onclick = resumeHold;
   $("new-trial").onsubmit = startTrial;
   for (const id of ["show-region", "show-age", "show-points", "show-path"]) $(id).onchange = draw;
   document.addEventListener("keydown", keys);

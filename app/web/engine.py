@@ -24,7 +24,7 @@ __all__ = ["EngineClient", "EngineError"]
 log = logging.getLogger("clearfield.engine")
 
 # The Supervisor's methods the server may call, and nothing else.
-COMMANDS = ("start_trial", "approve", "veto", "state", "proposal",
+COMMANDS = ("start_trial", "approve", "veto", "resume", "state", "proposal",
             "current_proposal", "trial_status", "trials", "events", "tick_log_start",
             "tick_log_stop")
 

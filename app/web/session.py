@@ -67,6 +67,9 @@ class TrialRequest:
                            # A surgeon takes time to decide: the trial waits longer for
                            # progress than the benchmark's automatic approvals need.
                            stall_s=60.0, max_duration_s=900.0,
+                           # A hold waits for the surgeon (who may resume it once its
+                           # cause has cleared); a benchmark's trial ends on it.
+                           end_on_resumable_fault=False,
                            pipeline=PipelineConfig())
 
 

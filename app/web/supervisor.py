@@ -54,7 +54,8 @@ MAX_BEHIND_S = 0.25  # real time: a loop this far behind the wall clock lets the
 # The loop's own events that go into the records (after the loop has acted on them).
 READ_WAIT_S = 0.5  # a read waits this long at most for the records queued before it
 STORE_TIMEOUT_S = 5.0  # how long a decision that must be recorded first waits for the store
-RECORDED_LOOP_EVENTS = ("fault", "declined", "skipped", "valve", "reference", "stop")
+RECORDED_LOOP_EVENTS = ("fault", "declined", "skipped", "valve", "reference", "stop", "paused",
+                        "resume", "registration", "registration_hold", "scope_moved")
 
 PHASE_TEXT = {
     Phase.DETECTING: "Watching for flowing blood",
@@ -236,6 +237,35 @@ class Supervisor:
             self._refresh_state()
             return live.workflow.proposals[proposal_id]
 
+    def resume(self, actor: str) -> dict:
+        """Leave the loop's hold whose cause has cleared: recorded first (as an approval is),
+        then the loop detects again; a new proposal still needs its approval.
+
+        Raises:
+            Conflict: no trial, nothing held, or the cause persists (says which).
+            StoreUnavailable: the resume could not be recorded: nothing changes.
+        """
+        with self._lock:
+            live = self._live
+            if live is None:
+                raise Conflict("no trial is running")
+            refusal = live.session.loop.resume_refusal()
+            if refusal is not None:
+                raise Conflict(f"cannot resume: {refusal}")
+            fault = live.session.loop.fault
+            now = live.session.time_s
+        self._write(live, [Event("resume_asked", now, None, actor, {"fault": fault})],
+                    now=True)
+        with self._lock:
+            if self._live is not live:
+                raise Conflict("the trial ended while the resume was being recorded")
+            refusal = live.session.loop.resume(actor)
+            if refusal is not None:
+                raise Conflict(f"cannot resume: {refusal}")
+            self._write(live, live.workflow.resume(live.session.time_s, actor))
+            self._refresh_state()
+            return {"resumed": True, "fault": fault}
+
     def abort(self, actor: str) -> dict:
         """Hold the arm now if it is executing; otherwise nothing happens (and says so).
 
@@ -352,7 +382,7 @@ class Supervisor:
         if live is None:
             return {"phase": None, "phase_text": "No trial", "trial": None,
                     "session": None, "last_event": self.last_event_seq, "proposal": None,
-                    "arm": None, "fault": None, "registration": None,
+                    "arm": None, "fault": None, "registration": None, "resume": None,
                     "records": self.recorder.status(),
                     "figures": None}
         session, wf = live.session, live.workflow
@@ -373,6 +403,7 @@ class Supervisor:
             "arm": live.arm if live.status != "running" else session.arm(),
             "fault": session.loop.fault,
             "registration": _registration_view(session.loop, now),
+            "resume": _resume_view(session.loop),
             "records": self.recorder.status(),
             "figures": {**session.figures(),
                         "slipped_s": self.slipped_s},  # real time: how far the loop fell behind
@@ -429,7 +460,8 @@ class Supervisor:
             elif phase is not Phase.PROPOSED:  # it finished, or never started
                 self._write(live, wf.execution_ended(now, live.execution_started,
                                                      phase is Phase.DETECTING,
-                                                     session.loop.fault))
+                                                     session.loop.fault
+                                                     or session.loop.interrupted))
                 live.execution_started = False
         if (self.view is not None and session.kind == "sim"
                 and now - live.view_s >= self.view_period_s):
@@ -599,3 +631,11 @@ def _registration_view(loop, now_s: float) -> dict | None:
     if loop.registration is None:
         return {"mode": "fixed", "source": "prior", "pairs": 0}
     return {"mode": "online", **loop.registration.summary(now_s)}
+
+
+def _resume_view(loop) -> dict | None:
+    """Whether the loop's hold can be resumed now, and why not; None when not holding."""
+    if loop.fault is None:
+        return None
+    refusal = loop.resume_refusal()
+    return {"possible": refusal is None, "why": refusal}

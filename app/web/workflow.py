@@ -262,6 +262,14 @@ class Workflow:
         self.cooldown_until_s = now_s + self.cooldown_s
         return True, [Event("abort", now_s, record.id, actor)]
 
+    def resume(self, now_s: float, actor: str) -> list[Event]:
+        """A surgeon left the loop's hold (the loop said its cause had cleared): detecting
+        again; nothing moves until a new proposal is approved."""
+        if self.phase is not Phase.HOLDING:
+            raise Conflict(f"nothing to resume: the trial is {self.phase}")
+        self.phase = Phase.DETECTING
+        return [Event("resume", now_s, None, actor)]
+
     # -- internals ------------------------------------------------------------------------
     def _open(self, pid: str, proposal: Proposal, now_s: float) -> ProposalRecord:
         world = np.asarray(self.to_world_mm(proposal.waypoints_base_m), float).reshape(-1, 3)

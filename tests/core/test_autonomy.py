@@ -133,9 +133,57 @@ def test_a_valve_that_fails_keeps_the_arm_still():
 def test_a_late_tick_on_the_wall_clock_holds():
     loop, clock, arm = make_loop(realtime=True)
     run(loop, clock, executing)
-    clock.t_s += 0.2  # the process was stalled
+    clock.t_s += 0.3  # the process was stalled longer than hold_tick_gap_s
     loop.step()
-    _holds_with(loop, arm, "control tick 2")
+    _holds_with(loop, arm, "control tick 300 ms after the last (limit 200 ms")
+
+
+def test_a_short_gap_pauses_the_execution_and_it_goes_on():
+    """A tick 100 ms late (under hold_tick_gap_s, 200 ms) pauses the servo stream; the same
+    approved execution goes on, recorded; nothing holds."""
+    loop, clock, arm = make_loop(realtime=True)
+    run(loop, clock, executing)
+    sent = len(arm.servos)
+    clock.t_s += 0.1
+    loop.step()
+    assert loop.phase is Phase.EXECUTING and loop.fault is None
+    assert kinds(loop)[-1] == "paused" and loop.events[-1].detail["gap_ms"] == pytest.approx(
+        100.0, abs=1.0)
+    for _ in range(5):
+        clock.t_s += 0.01
+        loop.step()
+    assert len(arm.servos) > sent and loop.phase is Phase.EXECUTING
+
+
+def test_a_hold_is_resumed_only_once_its_cause_has_cleared():
+    loop, clock, arm = make_loop()
+    assert "not holding" in loop.resume("surgeon")
+    run(loop, clock, executing)
+    measured_at = clock.t_s
+    arm.clock = lambda: measured_at  # the arm's reports stop coming
+    for _ in range(12):
+        clock.t_s += 0.01
+        loop.step()
+    assert loop.fault is not None and str(loop.fault_cause) == "stale pose"
+    refusal = loop.resume("surgeon")
+    assert refusal is not None and "still" in refusal and loop.phase is Phase.HOLDING
+    arm.clock = clock.now_s  # the reports come again
+    servos = len(arm.servos)
+    assert loop.resume_refusal() is None
+    assert loop.resume("surgeon") is None
+    assert loop.phase is Phase.DETECTING and loop.fault is None
+    event = loop.events[-1]
+    assert event.kind == "resume" and event.detail["by"] == "surgeon"
+    assert "measured_cp" in event.detail["fault"] and len(arm.servos) == servos
+
+
+def test_a_stalled_camera_or_a_failed_valve_cannot_be_resumed_until_fixed():
+    loop, clock, arm = make_loop(stall_at=40)
+    run(loop, clock, lambda lp: lp.fault is not None)
+    assert "no frames" in loop.resume("surgeon")
+    loop, clock, arm = make_loop(valve=FakeValve(fail=True))
+    run(loop, clock, lambda lp: lp.fault is not None)
+    assert "needs a person" in loop.resume("surgeon")
 
 
 def test_a_stale_pose_holds():

@@ -145,8 +145,11 @@ def test_a_slow_detector_delays_no_control_tick_on_the_wall_clock(threaded):
             assert ticks > 50  # the path outlasts most of the second
             assert len(loop.arm.servos) - sent >= 0.8 * ticks, (ticks, sent)
             assert loop.perception.dropped > 0  # 30 frames/s, about 12 detected
-        else:  # the reverse check: inline, the same detector faults the execution
-            assert loop.fault is not None and "control tick" in loop.fault
-            assert "on its frame" in loop.fault
+        else:  # the reverse check: inline, the same detector makes the ticks late: each
+            # frame pauses the servo stream (recorded; under hold_tick_gap_s it goes on)
+            paused = [e for e in loop.events if e.kind == "paused"]
+            assert paused and all(e.detail["gap_ms"] > 50 for e in paused)
+            ticks = (clock.now_s() - began) / 0.01
+            assert len(loop.arm.servos) - sent < 0.8 * ticks
     finally:
         loop.stop("test over")

@@ -23,6 +23,7 @@ from app.web.api.schemas import (
     EventView,
     Health,
     ProposalView,
+    Resumed,
     SessionOpened,
     StateView,
     TrialCreate,
@@ -184,6 +185,17 @@ def veto(proposal_id: str, supervisor: SupervisorDep, who: Decider,
     with _refusals():
         record = supervisor.veto(proposal_id, who, body.reason if body else None)
     return Decided(id=record.id, status=record.status, changed=True)
+
+
+@router.post("/resume", response_model=Resumed, tags=["control"],
+             responses=answers(*WRITE, 409, 503))
+def resume(supervisor: SupervisorDep, who: Decider) -> Resumed:
+    """Leave a hold the loop made by itself (a late tick, a camera stall, a stale pose, the
+    arm) once its cause has cleared; refused (409, saying why) while it persists. Recorded
+    with who did it before it acts; nothing moves until a new proposal is approved."""
+    with _refusals():
+        result = supervisor.resume(who)
+    return Resumed(**result)
 
 
 # Aborts have threads of their own: they never wait for a worker that reads are holding.

@@ -130,6 +130,16 @@ class RegistrationView(_Out):
     age_s: float | None = Field(None, description="since the newest solve, session clock")
 
 
+class ResumeView(_Out):
+    possible: bool = Field(description="the hold's cause has cleared: a surgeon may resume")
+    why: str | None = Field(description="why not, while it persists")
+
+
+class Resumed(BaseModel):
+    resumed: bool
+    fault: str | None = Field(description="the hold that was left")
+
+
 class AbortResult(BaseModel):
     aborted: bool = Field(description="false: nothing was executing (a harmless no-op)")
     detail: str | None = None
@@ -202,6 +212,8 @@ class StateView(_Out):
     fault: str | None = Field(description="why the loop holds the arm by itself")
     registration: RegistrationView | None = Field(None, description="the camera-to-arm "
                                                   "registration; null without an arm")
+    resume: ResumeView | None = Field(None, description="while the loop holds on a fault: "
+                                      "whether a surgeon may resume it now")
     records: RecordsView
     figures: dict[str, Scalar] | None
 
