@@ -314,6 +314,8 @@ class AutonomyLoop:
                                                    config.registration_params)
         self._last_track_s = -np.inf
         self._moved_from: np.ndarray | None = None  # the registration before a scope move
+        self._reference_frame: Frame | None = None
+        self._reference_tip_base: np.ndarray | None = None
         # The newest sighting of the tool: (frame time s, tip in the base frame m, confidence).
         self.sighting: tuple[float, np.ndarray, float] | None = None
         self.phase = Phase.DETECTING
@@ -358,11 +360,13 @@ class AutonomyLoop:
         """The measured tip in the base frame (m), or None without an arm."""
         return None if self.arm is None else np.asarray(self.arm.measured_cp()[0])[:3, 3]
 
-    def tool_ignore_mask(self) -> np.ndarray | None:
-        """The tool's silhouette from the measured kinematics and the calibration, or None."""
+    def tool_ignore_mask(self, tip_base_m: np.ndarray | None = None) -> np.ndarray | None:
+        """The tool's silhouette from the measured kinematics (or a given tip) and the
+        registration in use, or None."""
         if not self._registered:
             return None
-        rcm_and_tip = np.stack([np.zeros(3), self.tip_base_m()])
+        tip = self.tip_base_m() if tip_base_m is None else tip_base_m
+        rcm_and_tip = np.stack([np.zeros(3), tip])
         ends = 1000.0 * apply(self._T_camera_base, rcm_and_tip)
         return shaft_silhouette(ends[0], ends[1], self.config.shaft_radius_mm, self.camera.K,
                                 self.camera.shape, self.config.tool_margin_px)
@@ -676,11 +680,23 @@ class AutonomyLoop:
         if not update.accepted:
             return
         self._T_camera_base = invert(registration.T_base_camera)
+        if update.correction_mm > 1.0 and self._moved_from is None:
+            # Where the tool "passed" was reckoned with the old transform: the extra descent
+            # learnt there (blood still seen where it passed) is learnt again. And the view
+            # before the bleed hid the tool where the old transform put it: taken again with
+            # the tool hidden where it was.
+            self._descent_mm, self._passed = None, None
+            if self._reference_frame is not None and self._reference_tip_base is not None:
+                hidden = self.tool_ignore_mask(self._reference_tip_base)
+                depth = self._depth(self._reference_frame, hidden, now)
+                if depth is not None:
+                    self.reference = _Reference(self.reference.image, hidden, depth)
         if self._moved_from is not None:
             # The closed loop's view before the bleed, carried to where the scope is now.
             T_new_old = self._T_camera_base @ self._moved_from
             if self.reference is not None:
                 self.reference = self.reference.moved(self.camera, T_new_old)
+            self._reference_frame = None  # seen from where the scope no longer is
             moved_mm, _ = correction(self._moved_from, registration.T_base_camera)
             self._emit("scope_moved", now, moved_mm=round(moved_mm, 2))
             self._moved_from = None
@@ -726,6 +742,10 @@ class AutonomyLoop:
         if self.depth is not None and self._registered:
             depth = self._depth(frame, hidden, now)
         self.reference = _Reference(frame.image.copy(), hidden, depth)
+        # Kept to take the reference again should the registration move the tool's
+        # silhouette in it (its depth there is the tool's, not the tissue's).
+        self._reference_frame = frame if depth is not None else None
+        self._reference_tip_base = None if self.arm is None else self.tip_base_m()
         valid = None if depth is None else float(np.isfinite(depth).mean())
         self._emit("reference", now, frame_index=frame.index, depth_valid=valid)
 
