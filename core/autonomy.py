@@ -54,6 +54,7 @@ __all__ = ["MODES", "REGISTRATIONS", "RESUMABLE", "AutonomyLoop", "Decision", "E
            "wait"]
 
 MAX_EVENTS = 10_000  # the loop's own history of events; a long session drops the oldest
+RECORD_CORRECTION_MM = 0.25  # a registration update moving the working points this much
 _OCCLUSION_KERNEL = np.ones((9, 41), np.uint8)  # 20 px each side along the stereo baseline
 Mode = Literal["paper", "closed-loop"]
 MODES: tuple[str, ...] = get_args(Mode)
@@ -671,10 +672,16 @@ class AutonomyLoop:
         if self.proposal is not None and self.proposal.executable:
             goals = self.proposal.waypoints_base_m
         before = registration.T_base_camera.copy()
+        first = not registration.estimated
         update = registration.update(now)
         if update is None:
             return
-        self._emit("registration", now, **update.as_dict())
+        # An update that moves the transform in use (by at least RECORD_CORRECTION_MM where
+        # the tool works), the first estimate, and a scope found moved are events; the many
+        # solves that change nothing a surgeon would notice are not (the state shows them).
+        if update.scope_moved or (update.accepted and (
+                first or update.correction_mm >= RECORD_CORRECTION_MM)):
+            self._emit("registration", now, **update.as_dict())
         if update.scope_moved and self._moved_from is None:
             self._moved_from = before  # the scope moved: where it was, until it is found
         if not update.accepted:
