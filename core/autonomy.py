@@ -14,6 +14,7 @@ first and are recorded after, as `LoopEvent`s.
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import dataclasses
 import enum
 import itertools
@@ -316,6 +317,8 @@ class AutonomyLoop:
         self._last_track_s = -np.inf
         self._moved_from: np.ndarray | None = None  # the registration before a scope move
         self._reference_frame: Frame | None = None
+        self._tracking = None  # (future, frame time s, tip base m): a search on its thread
+        self._tracking_pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._reference_tip_base: np.ndarray | None = None
         # The newest sighting of the tool: (frame time s, tip in the base frame m, confidence).
         self.sighting: tuple[float, np.ndarray, float] | None = None
@@ -410,6 +413,8 @@ class AutonomyLoop:
         seen = self.perception.poll()
         if seen is not None:
             self._seen(*seen, now)
+        if self._tracking is not None:
+            self._poll_tracking(now)
         self._last_see_s = time.perf_counter() - began
         if self.phase is Phase.PROPOSED:
             self._decide(now)
@@ -433,6 +438,8 @@ class AutonomyLoop:
         self._halt(now)
         self.phase = Phase.DONE
         self.perception.close()
+        if self._tracking_pool is not None:
+            self._tracking_pool.shutdown(wait=False, cancel_futures=True)
         self._emit("stop", now, reason=reason)
 
     def resume_refusal(self) -> str | None:
@@ -657,17 +664,44 @@ class AutonomyLoop:
         tip_mm = 1000.0 * apply(T_camera_base, tip_base)
         rcm_mm = 1000.0 * apply(T_camera_base, np.zeros(3))
         up_mm = tip_mm + 20.0 * (rcm_mm - tip_mm) / max(np.linalg.norm(rcm_mm - tip_mm), 1e-6)
-        seen = locate_tool(frame.image, frame.right, self.camera, self.calibration.baseline_mm,
-                           tip_mm, up_mm, self.config.tool)
+        args = (frame.image, frame.right, self.camera, self.calibration.baseline_mm, tip_mm,
+                up_mm, self.config.tool)
+        if self.perception.threaded:
+            # On the wall clock the search (~10 ms at 640x480) runs beside the control ticks,
+            # as detection does; its sighting is taken up at a later tick.
+            if self._tracking is None or self._tracking[0].done():
+                if self._tracking_pool is None:
+                    self._tracking_pool = concurrent.futures.ThreadPoolExecutor(
+                        1, thread_name_prefix="clearfield-tool")
+                self._tracking = (self._tracking_pool.submit(locate_tool, *args), frame.time_s,
+                                  tip_base)
+            return
+        self._take_sighting(locate_tool(*args), frame.time_s, tip_base, now)
+
+    def _poll_tracking(self, now: float) -> None:
+        """A sighting searched for on the tracking thread, once it is ready."""
+        if self._tracking is None or not self._tracking[0].done():
+            return
+        future, frame_s, tip_base = self._tracking
+        self._tracking = None
+        try:
+            seen = future.result()
+        except Exception as error:  # noqa: BLE001 - a search that fails is no sighting
+            self._skip(f"the tool search failed: {type(error).__name__}: {error}", now)
+            return
+        self._take_sighting(seen, frame_s, tip_base, now)
+
+    def _take_sighting(self, seen, frame_s: float, tip_base: np.ndarray, now: float) -> None:
+        """A sighting paired with the tip then, and the registration updated."""
         if not seen.found:
             return
         # The tool where the camera sees it, in the base frame (as the loop registers now).
-        self.sighting = (frame.time_s, apply(self.T_base_camera, seen.tip_camera_mm / 1000.0),
+        self.sighting = (frame_s, apply(self.T_base_camera, seen.tip_camera_mm / 1000.0),
                          seen.confidence)
         if seen.occluded or seen.confidence < self.config.min_track_confidence:
             return
         registration = self.registration
-        registration.add(seen.tip_camera_mm / 1000.0, tip_base, frame.time_s, seen.confidence)
+        registration.add(seen.tip_camera_mm / 1000.0, tip_base, frame_s, seen.confidence)
         goals = None
         if self.proposal is not None and self.proposal.executable:
             goals = self.proposal.waypoints_base_m
