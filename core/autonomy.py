@@ -56,6 +56,7 @@ __all__ = ["MODES", "REGISTRATIONS", "RESUMABLE", "AutonomyLoop", "Decision", "E
 
 MAX_EVENTS = 10_000  # the loop's own history of events; a long session drops the oldest
 RECORD_CORRECTION_MM = 0.25  # a registration update moving the working points this much
+MOVE_REWARP_S = 10.0  # after a scope move is found, its view is warped anew with each estimate
 _OCCLUSION_KERNEL = np.ones((9, 41), np.uint8)  # 20 px each side along the stereo baseline
 Mode = Literal["paper", "closed-loop"]
 MODES: tuple[str, ...] = get_args(Mode)
@@ -317,6 +318,8 @@ class AutonomyLoop:
         self._last_track_s = -np.inf
         self._moved_from: np.ndarray | None = None  # the registration before a scope move
         self._reference_frame: Frame | None = None
+        self._moved_reference: _Reference | None = None  # the view before a scope move
+        self._moved_found_s: float | None = None
         self._tracking = None  # (future, frame time s, tip base m): a search on its thread
         self._tracking_pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._reference_tip_base: np.ndarray | None = None
@@ -717,7 +720,11 @@ class AutonomyLoop:
                 first or update.correction_mm >= RECORD_CORRECTION_MM)):
             self._emit("registration", now, **update.as_dict())
         if update.scope_moved and self._moved_from is None:
-            self._moved_from = before  # the scope moved: where it was, until it is found
+            # The scope moved: where it was, and the view before the bleed as seen from there,
+            # kept until the new pose is found well (its turn too, not only where the tool is).
+            self._moved_from, self._moved_found_s = before, None
+            self._moved_reference = self.reference
+            self._reference_frame = None  # seen from where the scope no longer is
         if not update.accepted:
             return
         self._T_camera_base = invert(registration.T_base_camera)
@@ -733,14 +740,22 @@ class AutonomyLoop:
                 if depth is not None:
                     self.reference = _Reference(self.reference.image, hidden, depth)
         if self._moved_from is not None:
-            # The closed loop's view before the bleed, carried to where the scope is now.
+            # The closed loop's view before the bleed, carried from the old view to where the
+            # scope is now, again with each estimate for MOVE_REWARP_S after it was found (a
+            # few pairs place the tool well and the scope's turn less well: a view warped by
+            # a wrong turn puts the tissue millimetres off). No proposal until it is found.
             T_new_old = self._T_camera_base @ self._moved_from
-            if self.reference is not None:
-                self.reference = self.reference.moved(self.camera, T_new_old)
-            self._reference_frame = None  # seen from where the scope no longer is
-            moved_mm, _ = correction(self._moved_from, registration.T_base_camera)
-            self._emit("scope_moved", now, moved_mm=round(moved_mm, 2))
-            self._moved_from = None
+            if self._moved_reference is not None:
+                self.reference = self._moved_reference.moved(self.camera, T_new_old)
+            if self._moved_found_s is None:
+                self._moved_found_s = now
+                moved_mm, turned_deg = correction(self._moved_from,
+                                                  registration.T_base_camera)
+                self._emit("scope_moved", now, moved_mm=round(moved_mm, 2),
+                           turned_deg=round(turned_deg, 2),
+                           rotation_sigma_deg=round(update.rotation_sigma_deg, 2))
+            elif now - self._moved_found_s > MOVE_REWARP_S:
+                self._moved_from = self._moved_reference = self._moved_found_s = None
         if goals is None:
             return
         moved_mm, turned_deg = correction(before, registration.T_base_camera, goals)
@@ -855,6 +870,9 @@ class AutonomyLoop:
 
     def _propose(self, trajectory_px: np.ndarray, frame: Frame, ignore: np.ndarray | None,
                  now: float) -> None:
+        if self._moved_from is not None and self._moved_found_s is None:
+            self._skip("the scope moved: finding where it is before planning", now)
+            return
         waypoints = np.zeros((0, 3))
         if not self.advisory:
             waypoints = self._lift(trajectory_px, frame, ignore, now)

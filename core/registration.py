@@ -24,6 +24,7 @@ degrees.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -64,6 +65,12 @@ class RegistrationParams:
     # the estimate (mm, Mahalanobis-free: a plain distance), so the older pairs are dropped.
     moved_mm: float = 3.0
     moved_pairs: int = 8
+    # After a move, the estimate in use is the prior, wider in where the scope is than in
+    # how it is turned: an endoscope moved mid-trial turns little, and the few pairs a
+    # resting tool gives cannot tell its turn (the ECM's measured_cp, where it is read, says
+    # more: OnlineRegistration.camera_moved).
+    moved_rotation_deg: float = 1.5
+    moved_translation_mm: float = 15.0
 
     def __post_init__(self) -> None:
         for name in ("prior_rotation_deg", "prior_translation_mm", "lateral_sigma_mm",
@@ -310,6 +317,7 @@ class OnlineRegistration:
         self.fit: RegistrationFit | None = None
         self._pairs = _Pairs()
         self._prior_for_solve = self.prior.copy()
+        self._solve_params = params
         self._added_since_solve = 0
 
     @property
@@ -384,13 +392,16 @@ class OnlineRegistration:
         if moved:
             self._pairs.keep_newest(p.moved_pairs)
             self._prior_for_solve = self.T_base_camera.copy()
+            self._solve_params = dataclasses.replace(
+                p, prior_rotation_deg=p.moved_rotation_deg,
+                prior_translation_mm=p.moved_translation_mm)
             if len(self._pairs) < p.min_pairs:
                 update = RegistrationUpdate(now_s, False, len(self._pairs), 0, 0.0, 0.0,
                                             math.inf, math.inf, 0.0, 0.0, True)
                 self.last = update
                 return update
         camera, base, sigma = self._pairs.arrays()
-        fit = solve_registration(camera, base, sigma, self._prior_for_solve, p)
+        fit = solve_registration(camera, base, sigma, self._prior_for_solve, self._solve_params)
         self.fit = fit
         work = (self.work_points_base_m() if work_points_base_m is None
                 else np.asarray(work_points_base_m, float).reshape(-1, 3))
