@@ -172,18 +172,7 @@ def _find_shaft(image_bgr: np.ndarray, predicted_tip_rc: np.ndarray,
                predicted_axis_rc: np.ndarray, predicted_width_px: float, search_px: float,
                params: ToolTrackParams = ToolTrackParams(), shaft_px: float | None = None,
                metal: np.ndarray | None = None) -> tuple[ToolSighting | None, str]:
-    """The shaft in one image near a prediction, and why not (see `find_shaft`).
-
-    Args:
-        image_bgr: uint8 (H, W, 3).
-        predicted_tip_rc: (2,) where the tip should be, (row, col) px.
-        predicted_axis_rc: (2,) the direction from the tip up the shaft, (row, col).
-        predicted_width_px: the shaft's expected width at the tip, px.
-        search_px: how far from the prediction the tip may be, px.
-        params: the look of metal and the tolerances.
-        shaft_px: how much of the shaft above the tip to look at (default from params).
-        metal: the image's metal mask, if already computed.
-    """
+    """`find_shaft`, and why not (a sentence; "" when found)."""
     h, w = image_bgr.shape[:2]
     tip0 = np.asarray(predicted_tip_rc, float)
     width0 = float(predicted_width_px)

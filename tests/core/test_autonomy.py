@@ -138,6 +138,15 @@ def test_a_late_tick_on_the_wall_clock_holds():
     _holds_with(loop, arm, "control tick 300 ms after the last (limit 200 ms")
 
 
+def _stop_reports(loop, clock, arm) -> None:
+    """The arm's reports stop coming (measured_cp keeps its stamp) for 120 ms of ticks."""
+    measured_at = clock.t_s
+    arm.clock = lambda: measured_at
+    for _ in range(12):
+        clock.t_s += 0.01
+        loop.step()
+
+
 def test_a_short_gap_pauses_the_execution_and_it_goes_on():
     """A tick 100 ms late (under hold_tick_gap_s, 200 ms) pauses the servo stream; the same
     approved execution goes on, recorded; nothing holds."""
@@ -159,11 +168,7 @@ def test_a_hold_is_resumed_only_once_its_cause_has_cleared():
     loop, clock, arm = make_loop()
     assert "not holding" in loop.resume("surgeon")
     run(loop, clock, executing)
-    measured_at = clock.t_s
-    arm.clock = lambda: measured_at  # the arm's reports stop coming
-    for _ in range(12):
-        clock.t_s += 0.01
-        loop.step()
+    _stop_reports(loop, clock, arm)
     assert loop.fault is not None and str(loop.fault_cause) == "stale pose"
     refusal = loop.resume("surgeon")
     assert refusal is not None and "still" in refusal and loop.phase is Phase.HOLDING
@@ -189,11 +194,7 @@ def test_a_stalled_camera_or_a_failed_valve_cannot_be_resumed_until_fixed():
 def test_a_stale_pose_holds():
     loop, clock, arm = make_loop()
     run(loop, clock, executing)
-    measured_at = clock.t_s
-    arm.clock = lambda: measured_at  # the arm's reports stop coming
-    for _ in range(12):
-        clock.t_s += 0.01
-        loop.step()
+    _stop_reports(loop, clock, arm)
     _holds_with(loop, arm, "measured_cp is")
 
 
