@@ -335,16 +335,8 @@ def _fit_line(soft: np.ndarray, lo: np.ndarray, centre: np.ndarray, axis: np.nda
     interpolated), their midpoint is the centre there, and a line through the midpoints
     (those past 1 px dropped) the axis. Returns (centre, axis, width, (along, width) per
     row) or None."""
-    step = 0.25
-    half = 0.5 * width_px + 3.0
-    across = np.arange(-half, half + step / 2, step)
-    j0 = len(across) // 2
     normal = np.array([axis[1], -axis[0]])
-    rows = centre[0] + axis[0] * along[:, None] + normal[0] * across[None, :] - lo[0]
-    cols = centre[1] + axis[1] * along[:, None] + normal[1] * across[None, :] - lo[1]
-    strip = cv2.remap(soft, cols.astype(np.float32), rows.astype(np.float32),
-                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    left, right = _edges(strip[:, :j0 + 1][:, ::-1], step), _edges(strip[:, j0:], step)
+    left, right = _side_edges(soft, lo, centre, axis, width_px, along)
     width = left + right
     ok = np.isfinite(width) & (width > 0.5 * width_px) & (width < 1.6 * width_px)
     if ok.sum() < 4:
@@ -405,6 +397,14 @@ def _subpixel(soft: np.ndarray, lo: np.ndarray, centre: np.ndarray, axis: np.nda
 
 def _widths(soft, lo, centre, axis, width_px, along):
     """The shaft's width (px, NaN where its edges are not clean) at positions along its line."""
+    left, right = _side_edges(soft, lo, centre, axis, width_px, along)
+    return left + right
+
+
+def _side_edges(soft, lo, centre, axis, width_px, along) -> tuple[np.ndarray, np.ndarray]:
+    """The soft metal map straightened along a line (rows at the `along` positions, sampled
+    every 0.25 px across): each row's distance from the line to its left and right edge,
+    where the map first falls below a half (NaN where it does not)."""
     step = 0.25
     half = 0.5 * width_px + 3.0
     across = np.arange(-half, half + step / 2, step)
@@ -414,7 +414,7 @@ def _widths(soft, lo, centre, axis, width_px, along):
     cols = centre[1] + axis[1] * along[:, None] + normal[1] * across[None, :] - lo[1]
     strip = cv2.remap(soft, cols.astype(np.float32), rows.astype(np.float32),
                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    return _edges(strip[:, :j0 + 1][:, ::-1], step) + _edges(strip[:, j0:], step)
+    return _edges(strip[:, :j0 + 1][:, ::-1], step), _edges(strip[:, j0:], step)
 
 
 def _edges(profile: np.ndarray, step: float) -> np.ndarray:
