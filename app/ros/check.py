@@ -31,7 +31,7 @@ def _pct(values, q) -> float | None:
 
 def robot_check(arm, ral, move_mm: float = 5.0, say=print) -> dict:
     """Run the check on a `CrtkArm`; the report (with `ok` and, when not, `problem`)."""
-    from app.ros.crtk import CrtkError, CrtkUntrusted
+    from app.ros.crtk import CrtkError, CrtkUntrusted, hold_quietly
 
     report: dict = {"ok": False, "arm": arm.namespace, "move_mm": move_mm}
     try:
@@ -113,10 +113,7 @@ def robot_check(arm, ral, move_mm: float = 5.0, say=print) -> dict:
             report["untrusted"] = {"cause": error.fault.cause.name, "topic": error.fault.topic,
                                    "callers": list(error.fault.callers)}
         say(f"robot check FAILED: {error}")
-        try:
-            arm.hold()
-        except Exception:  # noqa: BLE001 - holding is the best left to do
-            pass
+        hold_quietly(arm)
     return report
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from app.ros.guard import GuardFault, MotionBound, PublisherGuard
 from core.arm import Arm, ArmState, OperatingState
 
-__all__ = ["CrtkArm", "CrtkError", "CrtkTimeout", "CrtkUntrusted", "pose_to_matrix",
+__all__ = ["CrtkArm", "CrtkError", "CrtkTimeout", "CrtkUntrusted", "hold_quietly", "pose_to_matrix",
            "matrix_to_pose"]
 
 
@@ -339,3 +339,12 @@ class CrtkArm(Arm):
 
     def hold(self) -> None:
         self._hold.publish(self._Empty())
+
+
+def hold_quietly(arm) -> None:
+    """After a failed procedure (robot check, robot register): hold the arm, whatever it
+    answers; the failure itself is already being reported."""
+    try:
+        arm.hold()
+    except Exception:  # noqa: BLE001 - holding is the best left to do
+        pass

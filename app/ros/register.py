@@ -95,7 +95,7 @@ def robot_register(arm, camera, prior_T_base_camera: np.ndarray, camera_model, b
     """Move the tool through the poses, find it in each, solve; the report (`ok`, and
     `problem` when not). The arm ends where it started. `clock_now_s` is the camera's
     clock (its frames' stamps): a frame exposed before the arm settled is not used."""
-    from app.ros.crtk import CrtkError
+    from app.ros.crtk import CrtkError, hold_quietly
 
     report: dict = {"ok": False, "arm": arm.namespace, "box_mm": box_mm}
     params = ToolTrackParams()
@@ -170,10 +170,7 @@ def robot_register(arm, camera, prior_T_base_camera: np.ndarray, camera_model, b
     except (CrtkError, TimeoutError, ValueError) as error:
         report["problem"] = str(error)
         say(f"robot register FAILED: {error}")
-        try:
-            arm.hold()
-        except Exception:  # noqa: BLE001 - holding is the best left to do
-            pass
+        hold_quietly(arm)
     return report
 
 
