@@ -236,7 +236,9 @@ def test_with_no_dashboard_answering_the_dead_man_holds_the_arm(setup):
         "status"] != "executing" and p, 5, "the execution to end")
     held_s = time.monotonic() - left
     print(f"dashboard dropped: the dead-man held the arm {held_s:.2f} s later (as polled)")
-    assert proposal["status"] == "aborted" and proposal["decided_by"] == "dead-man"
+    events = setup.api.get("/api/events?limit=5000").json()
+    assert proposal["status"] == "aborted" and proposal["decided_by"] == "dead-man", (
+        proposal, [(e["kind"], e.get("detail")) for e in events][-12:])
     # The 1 s limit counts from the last heartbeat, up to 0.25 s before the drop.
     assert 0.7 < held_s < 2.0, held_s
     aborts = [e for e in setup.api.get("/api/events?limit=5000").json()
