@@ -435,6 +435,37 @@ class AutonomyLoop:
         self._emit("abort", now, reason=reason, was_executing=executing)
         return executing
 
+    def camera_moved(self, T_old_new: np.ndarray, source: str = "ecm") -> None:  # noqa: N803
+        """The scope moved by a known motion (the ECM's `measured_cp` before and after):
+        `T_old_new` is the new camera's pose in the old camera's frame, m.
+
+        The registration in use follows at once (online, its pairs and its prior too, and
+        the tool seen since refines it as before); the closed loop's view before the bleed
+        is carried to the new view. An execution goes on: its goals are in the base frame.
+        """
+        if not self._registered:
+            return
+        T_old_new = np.asarray(T_old_new, float)
+        if T_old_new.shape != (4, 4) or not np.all(np.isfinite(T_old_new)):
+            raise ValueError(f"a camera move is a finite 4x4 transform, got {T_old_new!r}")
+        now = self.clock.now_s()
+        before = self.T_base_camera.copy()
+        if self.registration is not None:
+            self.registration.camera_moved(T_old_new)
+        else:
+            self.calibration = dataclasses.replace(self.calibration,
+                                                   T_base_camera=before @ T_old_new)
+        self._T_camera_base = invert(self.T_base_camera)
+        if self._moved_from is None and self.reference is not None:
+            # (While a move the tool found is being placed, the view is carried from where
+            # the scope was then to the estimate in use, which now holds this move too.)
+            self.reference = self.reference.moved(self.camera, invert(T_old_new))
+        self._reference_frame = None  # seen from where the scope no longer is
+        self._descent_mm, self._passed = None, None  # learnt per pixel of the old view
+        moved_mm, turned_deg = correction(before, self.T_base_camera)
+        self._emit("scope_moved", now, source=source, moved_mm=round(moved_mm, 2),
+                   turned_deg=round(turned_deg, 2))
+
     def stop(self, reason: str) -> None:
         """End the loop: the arm holds where it is, the valve closes."""
         now = self.clock.now_s()

@@ -34,7 +34,7 @@ import numpy as np
 from core.geometry import apply, invert, make_transform
 
 __all__ = ["RegistrationFit", "RegistrationParams", "RegistrationUpdate", "OnlineRegistration",
-           "correction", "solve_registration"]
+           "ScopeWatch", "correction", "solve_registration"]
 
 
 @dataclass(frozen=True)
@@ -426,3 +426,69 @@ class OnlineRegistration:
         off_mm = 1000.0 * np.linalg.norm(apply(self.T_base_camera, camera[newest])
                                          - base[newest], axis=1)
         return bool(np.all(off_mm > p.moved_mm))
+
+
+class ScopeWatch:
+    """The scope's pose as its own arm reports it (the ECM's `measured_cp`: the camera in a
+    frame fixed to the cart), turned into the moves the registration must follow: one per
+    move, given once the scope has come to rest, so that the view is carried once and not
+    piecewise while it travels.
+
+    The camera frame is taken to be the reported frame (a camera mounted otherwise on its
+    arm turns the move's direction by that mounting; the tool seen afterwards corrects what
+    is left, as it does for a move nobody reported).
+
+    Args:
+        min_move_mm, min_turn_deg: a change smaller than both is no move (the arm's noise).
+        settle_s: the scope is at rest once its pose has stayed within still_mm and
+            still_deg of the newest for this long.
+    """
+
+    def __init__(self, min_move_mm: float = 0.2, min_turn_deg: float = 0.1,
+                 still_mm: float = 0.1, still_deg: float = 0.05, settle_s: float = 0.3) -> None:
+        if not (min_move_mm > 0 and min_turn_deg > 0 and still_mm > 0 and still_deg > 0
+                and settle_s > 0):
+            raise ValueError("ScopeWatch's tolerances and settle_s must be > 0")
+        self.min_move_mm, self.min_turn_deg = min_move_mm, min_turn_deg
+        self.still_mm, self.still_deg, self.settle_s = still_mm, still_deg, settle_s
+        self._recent: collections.deque[tuple[float, np.ndarray]] = collections.deque()
+        self._applied: np.ndarray | None = None  # the pose the registration knows
+
+    def add(self, T_cart_camera: np.ndarray, stamp_s: float) -> None:  # noqa: N803
+        """One reading of the scope's pose (4x4, m) at its stamp (s); out of order or
+        non-finite readings are ignored."""
+        T = np.asarray(T_cart_camera, float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not math.isfinite(stamp_s):
+            return
+        if self._recent and stamp_s <= self._recent[-1][0]:
+            return
+        if self._applied is None:
+            self._applied = T.copy()
+        self._recent.append((float(stamp_s), T.copy()))
+        while len(self._recent) > 2 and self._recent[1][0] <= stamp_s - self.settle_s:
+            self._recent.popleft()
+
+    @property
+    def moving(self) -> bool:
+        """The newest reading is away from the pose the registration knows."""
+        return bool(self._recent) and self._moved(self._applied, self._recent[-1][1])
+
+    def _moved(self, T_from: np.ndarray, T_to: np.ndarray) -> bool:
+        mm, deg = correction(T_from, T_to)
+        return mm > self.min_move_mm or deg > self.min_turn_deg
+
+    def settled_move(self) -> np.ndarray | None:
+        """The move since the pose last given (`T_old_new`: the new camera in the old one's
+        frame), once the scope is at rest there; None while it is still or travelling."""
+        if not self.moving:
+            return None
+        t_new, T_new = self._recent[-1]
+        if self._recent[0][0] > t_new - self.settle_s:
+            return None  # not at rest for settle_s yet (or not read for that long)
+        for _, T in self._recent:
+            mm, deg = correction(T, T_new)
+            if mm > self.still_mm or deg > self.still_deg:
+                return None
+        T_old_new = invert(self._applied) @ T_new
+        self._applied = T_new.copy()
+        return T_old_new

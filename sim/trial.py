@@ -27,6 +27,7 @@ from core.autonomy import (
     Registration,
     auto_approve,
 )
+from core.geometry import invert
 from core.registration import correction
 from sim.field import SurgicalField
 from sim.world import DEPTH_SOURCES, TICK_S, DepthName, SimWorld
@@ -65,6 +66,9 @@ class TrialConfig:
     # mm) at scope_move_s; the calibration the loop was given does not know.
     scope_move_s: float | None = None
     scope_move_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # True: the loop is told the move as it happens, as the ECM's measured_cp tells it over
+    # ROS (`serve --ecm-namespace ECM`); False: it must find the move from the tool it sees.
+    scope_move_known: bool = False
     probe_depth_mm: float | None = None  # None: the paper's 5 mm (paper), none (closed loop)
     clearance_mm: float = 1.0  # closed loop: goals this far above the tissue seen before
     tool_margin_px: float = 8.0  # widening of the projected tool mask
@@ -271,7 +275,10 @@ class Trial:
         if cfg.scope_move_s is not None and not self._scope_moved \
                 and self.time_s >= cfg.scope_move_s - 1e-9:
             self._scope_moved = True
+            before = self.world.T_base_camera_true
             self.field.endoscope.move(cfg.scope_move_mm)
+            if cfg.scope_move_known:
+                self.loop.camera_moved(invert(before) @ self.world.T_base_camera_true)
         # The paper's trial detects no more once it has executed: no frames to take then.
         self.world.advance(TICK_S, expose=self.config.render_always
                            or self.phase is not Phase.HOLDING)

@@ -1,4 +1,5 @@
-"""The endoscope and the suction valve on ROS topics: the loop's FrameSource and SuctionValve.
+"""The endoscope, its arm and the suction valve on ROS topics: the loop's FrameSource and
+SuctionValve, and the scope's moves.
 
 `RosStereoCamera` reads `sensor_msgs/Image` (`bgr8`, `rgb8` or `mono8`, without cv_bridge)
 on `/<camera>/left/image_raw` and `/<camera>/right/image_raw`, pairs them by stamp, and
@@ -6,7 +7,9 @@ hands the loop the newest pair as a `Frame` stamped on the loop's clock (its age
 `camera_info` gives the intrinsics and the baseline (`calibration_from_info`). Its four
 topics pass `app.ros.guard.PublisherGuard`: after a second publisher or a message from
 another node than the first, nothing more is kept and `read` gives no frame (`fault` says
-why). `RosValve` publishes the valve command on a `std_msgs/Bool` topic.
+why). `RosEcm` reads the endoscope arm's `measured_cp` (guarded as well) and gives each
+move of the scope once it has come to rest. `RosValve` publishes the valve command on a
+`std_msgs/Bool` topic.
 """
 
 from __future__ import annotations
@@ -18,8 +21,9 @@ import numpy as np
 
 from app.ros.guard import GuardFault, PublisherGuard
 from core.ports import Frame, FrameSource, SuctionValve, ValveError
+from core.registration import ScopeWatch
 
-__all__ = ["RosStereoCamera", "RosValve", "image_to_bgr", "info_to_intrinsics"]
+__all__ = ["RosEcm", "RosStereoCamera", "RosValve", "image_to_bgr", "info_to_intrinsics"]
 
 PAIR_TOLERANCE_S = 0.005  # left and right of one exposure carry stamps this close
 
@@ -152,6 +156,46 @@ class RosStereoCamera(FrameSource):
     @property
     def fps(self) -> float | None:
         return 30.0
+
+
+class RosEcm:
+    """The endoscope's arm under `/<ecm>/`: its `measured_cp` (the camera in the ECM's base
+    frame), read through a `PublisherGuard` into a `core.registration.ScopeWatch` that gives
+    each move of the scope once it has come to rest (`settled_move`)."""
+
+    def __init__(self, ral, namespace: str = "ECM") -> None:
+        from geometry_msgs.msg import PoseStamped
+
+        from app.ros.crtk import pose_to_matrix
+
+        self.ral, self.namespace = ral, namespace.strip("/")
+        self.topic = f"/{self.namespace}/measured_cp"
+        self.guard = PublisherGuard(f"/{self.namespace}")
+        self.watch = ScopeWatch()
+        self.received = 0
+        self._lock = threading.Lock()
+        self._to_matrix = pose_to_matrix
+        self._subscriber = None
+
+        def keep(message) -> None:
+            subscriber = self._subscriber  # (None for a message before it was kept)
+            publishers = None if subscriber is None else self.ral.publishers(subscriber)
+            with self._lock:
+                if not self.guard.admit(self.topic, self.ral.sender(message), publishers):
+                    return
+                self.watch.add(self._to_matrix(message.pose), message.header.stamp.to_sec())
+                self.received += 1
+        self._subscriber = ral.subscriber(self.topic, PoseStamped, keep, queue_size=10)
+
+    def settled_move(self) -> np.ndarray | None:
+        """The scope's move since the last one given (new camera in the old one's frame),
+        once it is at rest; None otherwise, and always once its topic is untrusted."""
+        with self._lock:
+            return None if self.guard.fault is not None else self.watch.settled_move()
+
+    def check_publishers(self) -> GuardFault | None:
+        self.guard.check_publishers(self.topic, self.ral.publishers(self._subscriber))
+        return self.guard.fault
 
 
 class RosValve(SuctionValve):

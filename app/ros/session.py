@@ -57,14 +57,14 @@ class RosSession:
 
     def __init__(self, request, spec, veto_cooldown_s: float) -> None:
         from app.ros.crtk import CrtkArm, CrtkError
-        from app.ros.devices import RosStereoCamera, RosValve
+        from app.ros.devices import RosEcm, RosStereoCamera, RosValve
         from app.ros.ral import Ral
 
         self.request, self.spec = request, spec
         self.clock = WallClock()
         self.ral = Ral("clearfield_serve")
         self.camera = RosStereoCamera(self.ral, spec.camera_namespace, self.clock.now_s)
-        self.crtk = None
+        self.crtk = self.ecm = None
         valve = None
         try:
             if spec.arm == "ros":
@@ -77,6 +77,8 @@ class RosSession:
                                     f"`clearfield robot check --arm-namespace "
                                     f"{spec.arm_namespace}` first (it enables and homes)")
                 valve = RosValve(self.ral, f"/{spec.arm_namespace}/suction")
+                if spec.ecm_namespace:
+                    self.ecm = RosEcm(self.ral, spec.ecm_namespace)
             first = self._first_frame()
         except Exception:
             self.ral.close()
@@ -151,6 +153,10 @@ class RosSession:
         self.ticks += 1
         before = self._untrusted()  # noted first: an executing loop reads it in this step,
         self.loop.step()  # holds the arm and records the fault with its reason
+        if self.ecm is not None:
+            move = self.ecm.settled_move()
+            if move is not None:  # the scope moved and has come to rest
+                self.loop.camera_moved(move, source=f"/{self.ecm.namespace}/measured_cp")
         fault = self._untrusted()
         if fault is not None and (before is not None or self.loop.phase is not Phase.EXECUTING):
             # As ArmLost: the supervisor ends the trial as failed with this reason. (A fault
@@ -169,7 +175,7 @@ class RosSession:
 
     def _untrusted(self):
         """The arm's or the camera's guard fault (their publishers polled now), or None."""
-        for device in (self.crtk, self.camera):
+        for device in (self.crtk, self.camera, self.ecm):
             fault = device.check_publishers() if device is not None else None
             if fault is not None:
                 return fault

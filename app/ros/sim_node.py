@@ -4,7 +4,9 @@
   at each change), `measured_cp`, `setpoint_cp`, `measured_js` (100 Hz); it takes
   `state_command` (enable, disable, home, unhome, pause, resume), `servo_cp`, `move_cp`
   (busy until there) and `hold`; an unreachable goal puts it in FAULT;
-- the stereo endoscope on `/<camera>/left|right/image_raw` (bgr8) and `camera_info`, 30 Hz;
+- the stereo endoscope on `/<camera>/left|right/image_raw` (bgr8) and `camera_info`, 30 Hz,
+  and its arm's `/<ecm>/measured_cp` (the left camera in the ECM's base frame, 100 Hz; it
+  follows `--scope-move` once the camera shows the move);
 - the suction valve on `/<arm>/suction` (std_msgs/Bool): the tip drinks only while open;
 - the ground truth on `/clearfield_sim/ground_truth` (std_msgs/String, JSON with
   `injected_ml`, `removed_ml`, `remaining_ml`, `time_s`, `max_penetration_mm`, the
@@ -53,7 +55,8 @@ class SimRosNode:
                  width: int = 320, height: int = 240, arm_namespace: str = "PSM1",
                  camera_namespace: str = "endoscope", bleed_after_s: float = 3.0,
                  registration_error: tuple[float, float] = (0.0, 0.0),
-                 scope_move: tuple[float, tuple[float, float, float]] | None = None) -> None:
+                 scope_move: tuple[float, tuple[float, float, float]] | None = None,
+                 ecm_namespace: str = "ECM") -> None:
         from geometry_msgs.msg import PoseStamped
         from sensor_msgs.msg import CameraInfo, Image, JointState
         from std_msgs.msg import Bool, Empty, String
@@ -85,6 +88,7 @@ class SimRosNode:
         self.ral, self.bleed_after_s = ral, bleed_after_s
         self.arm_ns, self.camera_ns = f"/{arm_namespace.strip('/')}", \
             f"/{camera_namespace.strip('/')}"
+        self.ecm_ns = f"/{ecm_namespace.strip('/')}"
         msgs = crtk_msgs()
         self._msgs, self._PoseStamped, self._JointState = msgs, PoseStamped, JointState
         self._Image, self._CameraInfo, self._String = Image, CameraInfo, String
@@ -101,6 +105,7 @@ class SimRosNode:
             "measured_cp": ral.publisher(f"{a}/measured_cp", PoseStamped, queue_size=2),
             "setpoint_cp": ral.publisher(f"{a}/setpoint_cp", PoseStamped, queue_size=2),
             "measured_js": ral.publisher(f"{a}/measured_js", JointState, queue_size=2),
+            "ecm": ral.publisher(f"{self.ecm_ns}/measured_cp", PoseStamped, queue_size=2),
             "left": ral.publisher(f"{c}/left/image_raw", Image, queue_size=2),
             "right": ral.publisher(f"{c}/right/image_raw", Image, queue_size=2),
             "left_info": ral.publisher(f"{c}/left/camera_info", CameraInfo, queue_size=2),
@@ -182,6 +187,12 @@ class SimRosNode:
         js.name = ["outer_yaw", "outer_pitch", "outer_insertion"]
         js.position = [float(v) for v in psm.measured_js()]
         self.pub["measured_js"].publish(js)
+        # The scope's arm: the camera in the ECM's base frame (here the field's own, m).
+        T_ecm_camera = self.field.endoscope.left.camera.T_world_camera.copy()
+        T_ecm_camera[:3, 3] /= 1000.0
+        ecm = self._stamped_pose(T_ecm_camera, stamp)
+        ecm.header.frame_id = f"{self.ecm_ns[1:]}_base"
+        self.pub["ecm"].publish(ecm)
 
     def _publish_state(self, stamp) -> None:
         state = self.psm.operating_state()
@@ -348,6 +359,8 @@ def add_parser(sim_commands) -> None:
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--arm-namespace", default="PSM1")
     p.add_argument("--camera-namespace", default="endoscope")
+    p.add_argument("--ecm-namespace", default="ECM", help="the endoscope's arm, whose "
+                   "measured_cp gives the scope's pose (default ECM)")
     p.add_argument("--bleed-after", type=float, default=3.0, metavar="S",
                    help="the bleed starts this long after start-up (default 3 s)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
@@ -372,7 +385,8 @@ def _cmd(args) -> int:
     ral = Ral("clearfield_sim", args.master_uri, anonymous=False)
     node = SimRosNode(ral, args.scene, args.injection, args.seed, args.width, args.height,
                       args.arm_namespace, args.camera_namespace, args.bleed_after,
-                      registration_error=error, scope_move=move)
+                      registration_error=error, scope_move=move,
+                      ecm_namespace=args.ecm_namespace)
     if args.registration_out:
         node.world.calibration.save(args.registration_out)
     print(f"ClearField simulator on ROS: arm {node.arm_ns}, endoscope {node.camera_ns}, "

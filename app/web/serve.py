@@ -34,6 +34,9 @@ def add_parser(commands) -> None:
     p.add_argument("--arm-namespace", default="PSM1", help="on ROS: the arm (default PSM1)")
     p.add_argument("--camera-namespace", default="endoscope",
                    help="on ROS: the stereo endoscope (default endoscope)")
+    p.add_argument("--ecm-namespace", default=None, metavar="NS",
+                   help="on ROS: the endoscope's arm (e.g. ECM); its measured_cp moves the "
+                   "registration with the scope (default: not read)")
     p.add_argument("--loop", action="store_true", help="replay a video file at its end")
     p.add_argument("--calibration", "--registration", metavar="FILE", help="a calibration "
                    "JSON (intrinsics, T_base_camera_m, workspace, baseline_mm)")
@@ -76,7 +79,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.deadman is not None and not args.deadman > 0:
         raise InputError(f"--deadman must be a positive number of seconds, got {args.deadman}")
     spec = SourceSpec(args.source, args.right, arm, args.loop, args.calibration,
-                      args.arm_namespace, args.camera_namespace)
+                      args.arm_namespace, args.camera_namespace, args.ecm_namespace)
     spec.check()
     from app.web.store import Store
     Store(args.db).close()  # a bad --db fails here, in one line, before anything runs

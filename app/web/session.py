@@ -86,6 +86,8 @@ class SourceSpec:
         calibration: a calibration JSON file (core.ports.Calibration), or None.
         arm_namespace, camera_namespace: on ROS (source "ros"), where the PSM and the
             stereo endoscope are.
+        ecm_namespace: on ROS, the endoscope's arm, whose measured_cp tells the scope's
+            moves (None: not read; the moves are found from the tool seen).
     """
 
     source: str = "sim"
@@ -95,6 +97,7 @@ class SourceSpec:
     calibration: str | None = None
     arm_namespace: str = "PSM1"
     camera_namespace: str = "endoscope"
+    ecm_namespace: str | None = None
 
     @property
     def simulated(self) -> bool:
@@ -109,6 +112,9 @@ class SourceSpec:
         `probe` does)."""
         if self.arm not in ARMS:
             raise InputError(f"--arm must be one of {', '.join(ARMS)}, got {self.arm!r}")
+        if self.ecm_namespace is not None and self.arm != "ros":
+            raise InputError("--ecm-namespace moves the registration with the scope: use it "
+                             "with --source ros --arm ros")
         if self.simulated:
             if self.arm != "sim":
                 raise InputError("the simulated field comes with its simulated arm: use "

@@ -13,6 +13,7 @@ from core.geometry import apply, make_transform, perturb
 from core.registration import (
     OnlineRegistration,
     RegistrationParams,
+    ScopeWatch,
     correction,
     solve_registration,
 )
@@ -158,3 +159,56 @@ def test_bad_input():
     assert reg.update(0.0) is None  # no pairs: nothing to solve
     fit = solve_registration(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), T_TRUE)
     assert np.allclose(fit.T_base_camera, T_TRUE) and fit.pairs == 0
+
+
+def _scope(x_mm: float, turn_deg: float = 0.0) -> np.ndarray:
+    """The scope's pose on its arm: x_mm along the cart's x, turned about its own axis."""
+    c, s = math.cos(math.radians(turn_deg)), math.sin(math.radians(turn_deg))
+    return make_transform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
+                          [x_mm / 1000.0, 0.02, 0.1])
+
+
+def test_a_scope_move_is_given_once_when_the_scope_has_come_to_rest():
+    watch = ScopeWatch(settle_s=0.3)
+    rng = np.random.default_rng(3)
+    t = 0.0
+    for _ in range(100):  # at rest, with the arm's own noise (20 um): no move
+        watch.add(perturb(_scope(0.0), 0.01, 0.02, rng, length_unit="m"), t)
+        t += 0.01
+        assert watch.settled_move() is None
+    for i in range(1, 51):  # travelling 5 mm and turning 2 deg over 0.5 s: not yet
+        watch.add(_scope(0.1 * i, 0.04 * i), t)
+        t += 0.01
+        assert watch.settled_move() is None
+        assert watch.moving or i < 3  # (under 0.2 mm and 0.1 deg: the noise)
+    arrived_s, given = t - 0.01, []  # (the last of those readings was there already)
+    for _ in range(60):  # at rest again
+        watch.add(_scope(5.0, 2.0), t)
+        move = watch.settled_move()
+        if move is not None:
+            given.append((t, move))
+        t += 0.01
+    assert len(given) == 1, "one move, given once"
+    at_s, move = given[0]
+    assert 0.3 - 1e-6 <= at_s - arrived_s <= 0.31  # once at rest for settle_s
+    # The move is the new camera in the old one's frame: the truth, within the noise kept.
+    expected = np.linalg.inv(_scope(0.0)) @ _scope(5.0, 2.0)
+    mm, deg = correction(expected, move)
+    assert mm < 0.1 and deg < 0.05, (mm, deg)
+    assert not watch.moving
+
+
+def test_a_scope_watch_ignores_readings_out_of_order_and_not_finite():
+    watch = ScopeWatch(settle_s=0.2)
+    watch.add(_scope(0.0), 1.0)
+    watch.add(_scope(9.0), 0.5)  # older than the newest: dropped
+    bad = _scope(9.0)
+    bad[0, 3] = math.nan
+    watch.add(bad, 1.1)
+    assert not watch.moving
+    for i in range(40):
+        watch.add(_scope(3.0), 1.2 + 0.01 * i)
+    move = watch.settled_move()
+    assert move is not None and abs(1000 * move[0, 3] - 3.0) < 1e-9
+    with pytest.raises(ValueError):
+        ScopeWatch(settle_s=0.0)

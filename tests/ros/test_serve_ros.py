@@ -127,7 +127,8 @@ class Setup:
     """roscore's simulator, checked by `robot check`, under `serve --source ros --arm ros`
     (its dead-man on, as by default), watched by one dashboard."""
 
-    def __init__(self, roscore, ral, tmp_path, *serve_args: str) -> None:
+    def __init__(self, roscore, ral, tmp_path, *serve_args: str,
+                 sim_args: tuple[str, ...] = ()) -> None:
         from std_msgs.msg import String
 
         self.truths: list[dict] = []
@@ -137,7 +138,7 @@ class Setup:
         self.inject = ral.publisher("/clearfield_sim/inject", String, queue_size=5)
         # The bleed starts once the app is watching: its closed loop takes the tissue from
         # the first frame, before any blood (as a surgeon starts supervising before the cut).
-        self.sim = SimRos(roscore, tmp_path, "--bleed-after", "15")
+        self.sim = SimRos(roscore, tmp_path, "--bleed-after", "15", *sim_args)
         self.serve = self.dashboard = None
         try:
             wait_until(lambda: self.truths, 30, "the simulator")
@@ -246,6 +247,27 @@ def test_with_no_dashboard_answering_the_dead_man_holds_the_arm(setup):
     assert aborts and aborts[-1]["actor"] == "dead-man"
 
 
+def test_the_ecms_measured_cp_moves_the_registration_with_the_scope(roscore, ral, tmp_path):
+    """`serve --ecm-namespace ECM`: the simulator's scope moves by (4, -3, 3) mm; the ECM's
+    measured_cp says so, and once the scope is at rest the loop lifts with the camera where
+    it now is (an event says by how much, and from where it knew)."""
+    setup = Setup(roscore, ral, tmp_path, "--ecm-namespace", "ECM",
+                  sim_args=("--scope-move", "20:4,-3,3"))
+    try:
+        def moved():
+            events = setup.api.get("/api/events?limit=5000").json()
+            return [e for e in events if e["kind"] == "loop_scope_moved"]
+        moves = wait_until(moved, 60, "the scope's move")
+        truth = setup.truths[-1]
+        assert truth["time_s"] >= 20.0
+        assert len(moves) == 1 and moves[0]["detail"]["source"] == "/ECM/measured_cp", moves
+        assert abs(moves[0]["detail"]["moved_mm"] - 5.83) < 0.05, moves
+        assert moves[0]["detail"]["turned_deg"] < 0.05, moves
+        assert setup.api.get("/api/state").json()["fault"] is None
+    finally:
+        setup.close()
+
+
 def test_ros_needs_its_registration_and_ros(tmp_path):
     result = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--source", "ros",
                              "--arm", "ros", "--db", str(tmp_path / "r.db")],
@@ -256,3 +278,7 @@ def test_ros_needs_its_registration_and_ros(tmp_path):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "--source ros" in result.stderr
     assert re.search(r"error", result.stderr)
+    result = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--ecm-namespace", "ECM",
+                             "--db", str(tmp_path / "r.db")],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "--ecm-namespace" in result.stderr, result.stderr

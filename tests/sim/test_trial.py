@@ -151,3 +151,29 @@ def test_bad_trial_configs():
         TrialConfig(depth="lidar")
     with pytest.raises(ValueError, match="rest_world_mm"):
         TrialConfig(rest_world_mm=(1.0, 2.0))
+
+
+@pytest.mark.parametrize("registration", ["online", "fixed"])
+def test_a_scope_move_told_as_it_happens_moves_the_registration_with_it(make_trial,
+                                                                        registration):
+    """The ECM's measured_cp over ROS, in the simulator: told the move, the loop lifts with
+    the camera where it now is at once (fixed or online); not told, it is the move's size off
+    until the tool seen finds it."""
+    from core.registration import correction
+
+    errors = {}
+    for known in (False, True):
+        config = dataclasses.replace(SHORT, registration=registration, scope_move_s=0.5,
+                                     scope_move_mm=(4.0, -3.0, 3.0), scope_move_known=known)
+        trial = make_trial(config)
+        while trial.time_s < 0.6:
+            trial.tick()
+        errors[known] = correction(trial.world.T_base_camera_true, trial.loop.T_base_camera)
+        moves = [e for e in trial.loop.events if e.kind == "scope_moved"]
+        assert bool(moves) is known
+        if known:
+            assert moves[0].detail["source"] == "ecm"
+            assert abs(moves[0].detail["moved_mm"] - float(np.linalg.norm([4, -3, 3]))) < 0.01
+            assert trial.loop.reference is not None  # carried to the new view
+    assert errors[True][0] < 0.01 and errors[True][1] < 0.01, errors
+    assert abs(errors[False][0] - float(np.linalg.norm([4, -3, 3]))) < 0.01, errors
