@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -203,7 +204,8 @@ def _find_shaft(image_bgr: np.ndarray, predicted_tip_rc: np.ndarray,
         if found is None:
             return None, "no end to the shaft"
         end, width_px, shaft_fill, cap_fill = found
-    fine = _subpixel(metalness(image_bgr[window], params), lo, centre, axis, end, width_px, local)
+    fine = _subpixel(_Maps(metalness(image_bgr[window], params), _levels(image_bgr[window])),
+                     lo, centre, axis, end, width_px, local)
     if fine is None:
         return None, "no straight edges along the shaft"
     centre, axis, end_along, width_px, cap_fill = fine
@@ -270,7 +272,7 @@ def _line_at_row(image_bgr: np.ndarray, row: float, predicted_tip_rc: np.ndarray
     if isinstance(coarse, str):
         return None, None, 0.0, coarse
     lo, window, _, centre, axis = coarse
-    soft = metalness(image_bgr[window], params)
+    soft = _Maps(metalness(image_bgr[window], params), _levels(image_bgr[window]))
     local = 6.0 * width0
     for _ in range(2):
         if abs(axis[0]) < 0.25:
@@ -327,7 +329,24 @@ def _best_line(pts: np.ndarray, tip0: np.ndarray, axis0: np.ndarray, width0: flo
     return centre, axis
 
 
-def _fit_line(soft: np.ndarray, lo: np.ndarray, centre: np.ndarray, axis: np.ndarray,
+class _Maps(NamedTuple):
+    """A window's soft metal map (`metalness`: where the shaft is) and its grey levels
+    (`_levels`: where exactly its edges are)."""
+
+    soft: np.ndarray
+    levels: np.ndarray
+
+
+def _levels(image_bgr: np.ndarray) -> np.ndarray:
+    """float32 (H, W): the mean of the blue and green channels. A pixel the shaft partly
+    covers mixes it linearly between the metal's level and the tissue's (red tissue and
+    blood are dark in both), which the saturation in `metalness` does not: its half-way
+    crossing lies where the background's colour puts it, and that differs between the eyes."""
+    b, g, _ = cv2.split(image_bgr)
+    return 0.5 * (b.astype(np.float32) + g.astype(np.float32))
+
+
+def _fit_line(soft: _Maps, lo: np.ndarray, centre: np.ndarray, axis: np.ndarray,
               width_px: float, along: np.ndarray):
     """The shaft's centre line to a fraction of a pixel, from the soft metal map of the window
     (origin `lo`) straightened along the coarse line: each row of the strip (the `along`
@@ -362,7 +381,7 @@ def _line_end(soft: np.ndarray, lo: np.ndarray, centre: np.ndarray, axis: np.nda
     falls below a half, interpolated. Returns its position along the axis or None."""
     step = 0.25
     t = np.arange(end + 0.8 * width_px + 2.0, end - 0.8 * width_px - 3.0, -step)
-    line = cv2.remap(soft, (centre[1] + axis[1] * t - lo[1]).astype(np.float32)[None],
+    line = cv2.remap(soft.soft, (centre[1] + axis[1] * t - lo[1]).astype(np.float32)[None],
                      (centre[0] + axis[0] * t - lo[0]).astype(np.float32)[None],
                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)[0]
     below = np.nonzero(line < 0.5)[0]
@@ -401,20 +420,59 @@ def _widths(soft, lo, centre, axis, width_px, along):
     return left + right
 
 
-def _side_edges(soft, lo, centre, axis, width_px, along) -> tuple[np.ndarray, np.ndarray]:
-    """The soft metal map straightened along a line (rows at the `along` positions, sampled
+def _side_edges(maps: _Maps, lo, centre, axis, width_px, along
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The window's maps straightened along a line (rows at the `along` positions, sampled
     every 0.25 px across): each row's distance from the line to its left and right edge,
-    where the map first falls below a half (NaN where it does not)."""
+    where the metal map first falls below a half (NaN where it does not), then moved to
+    where the grey levels cross half-way between the shaft's and the tissue's beside it."""
     step = 0.25
-    half = 0.5 * width_px + 3.0
+    half = 0.5 * width_px + 6.0
     across = np.arange(-half, half + step / 2, step)
     j0 = len(across) // 2
     normal = np.array([axis[1], -axis[0]])
-    rows = centre[0] + axis[0] * along[:, None] + normal[0] * across[None, :] - lo[0]
-    cols = centre[1] + axis[1] * along[:, None] + normal[1] * across[None, :] - lo[1]
-    strip = cv2.remap(soft, cols.astype(np.float32), rows.astype(np.float32),
-                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    return _edges(strip[:, :j0 + 1][:, ::-1], step), _edges(strip[:, j0:], step)
+    rows = (centre[0] + axis[0] * along[:, None] + normal[0] * across[None, :] - lo[0]
+            ).astype(np.float32)
+    cols = (centre[1] + axis[1] * along[:, None] + normal[1] * across[None, :] - lo[1]
+            ).astype(np.float32)
+    soft, levels = (cv2.remap(m, cols, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                              borderValue=0.0) for m in maps)
+    sides = []
+    for part in (slice(j0, None, -1), slice(j0, None)):
+        coarse = _edges(soft[:, part], step)
+        sides.append(_level_edges(levels[:, part], coarse, step))
+    return sides[0], sides[1]
+
+
+EDGE_MIN_CONTRAST = 20.0  # grey levels between the shaft and the tissue beside it
+
+
+def _level_edges(profile: np.ndarray, coarse: np.ndarray, step: float) -> np.ndarray:
+    """Each row's edge (distance from its first sample, px) where its grey-level `profile`
+    crosses half-way between the shaft's level (1.5-3.5 px inside the `coarse` edge) and the
+    tissue's (1.5-3.5 px outside it); the coarse edge where the two differ by under
+    EDGE_MIN_CONTRAST (metal against metal, a shadow) or the crossing is not found."""
+    n_rows, n = profile.shape
+    rows = np.arange(n_rows)[:, None]
+    k = np.where(np.isfinite(coarse), np.round(np.nan_to_num(coarse) / step), -1).astype(int)
+
+    def at(offsets: np.ndarray) -> np.ndarray:
+        return profile[rows, np.clip(k[:, None] + offsets[None, :], 0, n - 1)]
+
+    inside = np.median(at(np.arange(-14, -5)), axis=1)
+    outside = np.median(at(np.arange(6, 15)), axis=1)
+    threshold = 0.5 * (inside + outside)
+    offsets = np.arange(-8, 13)
+    window = at(offsets)
+    below = window < threshold[:, None]
+    j = np.argmax(below, axis=1)
+    r = np.arange(n_rows)
+    ok = ((k >= 14) & (k + 14 < n) & (inside - outside >= EDGE_MIN_CONTRAST)
+          & below[r, j] & (j > 0))
+    j1 = np.maximum(j, 1)
+    f0, f1 = window[r, j1 - 1], window[r, j1]
+    refined = step * (k + offsets[j1 - 1] + (f0 - threshold) / np.maximum(f0 - f1, 1e-6))
+    return np.where(ok, refined, coarse)
 
 
 def _edges(profile: np.ndarray, step: float) -> np.ndarray:

@@ -73,10 +73,11 @@ def _project(camera: CameraModel, p: np.ndarray) -> np.ndarray:
 # The cavity (the trials' scene) is held to issue 20's goal: found in >= 95 % of the frames
 # where the tip is in view, median 3D error <= 1.5 mm, from a prediction as far off as a
 # lab's registration puts it. Beside dim-clamp's clamp, in poor light (exposure 0.55, 3
-# grey levels of noise), from what is left once the estimate has converged, the tracker
-# falls short of that goal (2026-12-18: 81 % found, 2.1 mm): the bounds there are what it
-# must not fall below, not the goal.
-SCENES = [("cavity", (10.0, 20.0), 0.95, 1.5), ("dim-clamp", (0.0, 8.0), 0.75, 2.5)]
+# grey levels of noise), from what is left once the estimate has converged, it meets the
+# error goal (2026-12-18: 1.14 mm median) and falls short of the share found (34 of 42, 81 %:
+# where the suction shaft crosses the clamp's, the band found is sometimes the clamp's): the
+# share's bound there is what it must not fall below, not the goal.
+SCENES = [("cavity", (10.0, 20.0), 0.95, 1.5), ("dim-clamp", (0.0, 8.0), 0.75, 1.5)]
 
 
 @pytest.mark.parametrize(("scene", "off_mm", "found_share", "median_mm"), SCENES)
@@ -147,14 +148,14 @@ def _plain_shaft_pair(rng: np.random.Generator, tip_camera_mm: np.ndarray,
 
 def test_a_plain_metal_shaft_with_a_square_end_among_other_instruments():
     """A flat grey shaft (no shading) with a square end, another instrument across it, over a
-    strongly textured red background: found every time; its 3D error at most 2.5 mm at the
-    median (2026-12-18: 1.8 mm; short of issue 20's 1.5 mm: the edges' half-way crossing
-    moves with the background behind them, which differs between the eyes)."""
+    strongly textured red background: found every time; its 3D error at most issue 20's
+    1.5 mm at the median (2026-12-18: 0.94 mm; 1.24 mm with the edges where the metal map
+    crosses a half, which moves with the background's colour behind them)."""
     camera = CameraModel(np.array([[256.0, 0, 159.5], [0, 256.0, 119.5], [0, 0, 1]]), 320, 240)
     params = ToolTrackParams(rounded_end=False)
     rng = np.random.default_rng(1)
     errors = []
-    for _ in range(12):
+    for _ in range(30):
         tip = np.array([rng.uniform(-20, 20), rng.uniform(-15, 25), rng.uniform(85, 105)])
         rcm = np.array([0.0, -60.0, -10.0])
         left, right = _plain_shaft_pair(rng, tip, rcm, camera, 5.0)
@@ -162,7 +163,8 @@ def test_a_plain_metal_shaft_with_a_square_end_among_other_instruments():
         obs = locate_tool(left, right, camera, 5.0, predicted, up, params)
         assert obs.found, obs.reason
         errors.append(float(np.linalg.norm(obs.tip_camera_mm - tip)))
-    assert np.median(errors) <= 2.5, errors
+    print(f"plain shaft: median 3D error {np.median(errors):.2f} mm")
+    assert np.median(errors) <= 1.5, errors
 
 
 def test_blood_over_the_tip_marks_it_occluded_and_lowers_its_confidence():
