@@ -740,15 +740,16 @@ class AutonomyLoop:
         if self.proposal is not None and self.proposal.executable:
             goals = self.proposal.waypoints_base_m
         before = registration.T_base_camera.copy()
-        first = not registration.estimated
+        first = not registration.confirmed
         update = registration.update(now)
         if update is None:
             return
         # An update that moves the transform in use (by at least RECORD_CORRECTION_MM where
-        # the tool works), the first estimate, and a scope found moved are events; the many
-        # solves that change nothing a surgeon would notice are not (the state shows them).
-        if update.scope_moved or (update.accepted and (
-                first or update.correction_mm >= RECORD_CORRECTION_MM)):
+        # the tool works), the first well-conditioned estimate (taken, or agreeing with the
+        # calibration), and a scope found moved are events; the many solves that change
+        # nothing a surgeon would notice are not (the state shows them).
+        if update.scope_moved or (first and registration.confirmed) or (
+                update.accepted and update.correction_mm >= RECORD_CORRECTION_MM):
             self._emit("registration", now, **update.as_dict())
         if update.scope_moved and self._moved_from is None:
             # The scope moved: where it was, and the view before the bleed as seen from there,

@@ -58,6 +58,12 @@ class RegistrationParams:
     min_interval_s: float = 0.2  # ... unless this long has passed (a resting tool)
     # Well conditioned: the estimate's 1-sigma at the points the tool works at is below this.
     max_sigma_mm: float = 0.75
+    # The first estimate replaces the calibration only when it moves the working points by
+    # more than this: a smaller change is within the tracker's own bias (at no error,
+    # estimates settled 0.1-0.4 mm from the truth, and trials that took them cleared less
+    # than those that kept the exact prior). Once the calibration is shown wrong, every
+    # well-conditioned estimate is taken (holding the first one left trials 0.5-1 mm off).
+    min_correction_mm: float = 1.0
     # A new estimate that moves the working points by more than this while the arm executes
     # holds it (the trajectory was lifted with the old one).
     hold_correction_mm: float = 3.0
@@ -300,7 +306,9 @@ class OnlineRegistration:
     `add()` a pair whenever the tool is seen; `update()` solves (the loop calls it a few
     times a second) and returns what changed. `T_base_camera` is the transform in use: the
     prior, then the newest estimate that was well conditioned at the points the tool works
-    at (`work_points_base_m`, the tip's recent positions unless the loop says otherwise).
+    at (`work_points_base_m`, the tip's recent positions unless the loop says otherwise);
+    the first only if it moves them by more than `min_correction_mm` (an estimate that agrees
+    with the calibration confirms it), and the first after a scope move whatever it moves.
 
     Args:
         prior_T_base_camera: (4, 4) the calibration file's transform, m.
@@ -313,12 +321,16 @@ class OnlineRegistration:
         self.prior = np.asarray(prior_T_base_camera, float).copy()
         self.T_base_camera = self.prior.copy()
         self.estimated = False  # True once an estimate has been accepted
+        # True once a well-conditioned estimate has agreed with the transform in use (taken
+        # or within min_correction_mm of it): only then do pairs far from it mean a move.
+        self.confirmed = False
         self.last: RegistrationUpdate | None = None
         self.fit: RegistrationFit | None = None
         self._pairs = _Pairs()
         self._prior_for_solve = self.prior.copy()
         self._solve_params = params
         self._added_since_solve = 0
+        self._placing = False  # the scope moved: its new pose is not yet estimated
 
     @property
     def pairs(self) -> int:
@@ -363,7 +375,8 @@ class OnlineRegistration:
         calibration file; "estimated"), the newest solve's residual, pairs and 1-sigma, how
         long ago it was, and its correction."""
         last = self.last
-        return {"source": "estimated" if self.estimated else "prior", "pairs": self.pairs,
+        return {"source": "estimated" if self.estimated else "prior",
+                "confirmed": self.confirmed, "pairs": self.pairs,
                 "rms_mm": None if last is None else round(last.rms_mm, 2),
                 "sigma_mm": None if last is None else round(last.sigma_mm, 2),
                 "correction_mm": None if last is None else round(last.correction_mm, 2),
@@ -391,6 +404,7 @@ class OnlineRegistration:
         moved = self._scope_moved()
         if moved:
             self._pairs.keep_newest(p.moved_pairs)
+            self._placing = True
             self._prior_for_solve = self.T_base_camera.copy()
             self._solve_params = dataclasses.replace(
                 p, prior_rotation_deg=p.moved_rotation_deg,
@@ -406,11 +420,15 @@ class OnlineRegistration:
         work = (self.work_points_base_m() if work_points_base_m is None
                 else np.asarray(work_points_base_m, float).reshape(-1, 3))
         sigma_mm = fit.sigma_mm(work)
-        accepted = fit.inlier_count >= p.min_pairs and sigma_mm <= p.max_sigma_mm
         moved_mm, turned_deg = correction(self.T_base_camera, fit.T_base_camera, work)
+        if moved:
+            self._placing = True  # the scope's new pose is taken however little it differs
+        well = fit.inlier_count >= p.min_pairs and sigma_mm <= p.max_sigma_mm
+        self.confirmed |= well
+        accepted = well and (self.estimated or self._placing or moved_mm > p.min_correction_mm)
         if accepted:
             self.T_base_camera = fit.T_base_camera.copy()
-            self.estimated = True
+            self.estimated, self._placing = True, False
         update = RegistrationUpdate(now_s, accepted, fit.pairs, fit.inlier_count, fit.rms_mm,
                                     fit.max_mm, sigma_mm, fit.rotation_sigma_deg, moved_mm,
                                     turned_deg, moved)
@@ -419,7 +437,7 @@ class OnlineRegistration:
 
     def _scope_moved(self) -> bool:
         p = self.params
-        if not self.estimated or len(self._pairs) < p.moved_pairs + p.min_pairs:
+        if not self.confirmed or len(self._pairs) < p.moved_pairs + p.min_pairs:
             return False
         camera, base, _ = self._pairs.arrays()
         newest = slice(len(camera) - p.moved_pairs, None)

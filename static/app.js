@@ -244,7 +244,8 @@ function showState(state) {
 function registrationText(r) {
   if (!r) return "–";
   if (r.mode === "fixed") return "fixed: the calibration file's";
-  const source = r.source === "estimated" ? "estimated from the tool" : "calibration file (prior)";
+  const source = r.source === "estimated" ? "estimated from the tool"
+    : r.confirmed ? "calibration file, confirmed by the tool" : "calibration file (prior)";
   if (r.rms_mm === null || r.rms_mm === undefined) return `${source} · ${r.pairs} pairs`;
   return `${source} · ${r.rms_mm.toFixed(1)} mm RMS · ${r.pairs} pairs · ±${r.sigma_mm.toFixed(1)} mm · ${r.age_s.toFixed(1)} s ago`;
 }

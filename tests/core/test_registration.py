@@ -98,8 +98,11 @@ def test_online_estimate_is_accepted_once_conditioned_and_skips_redundant_pairs(
         update = reg.update(2.0 + 0.1 * i)
         if update is not None:
             updates.append(update)
-    assert updates and updates[-1].accepted and reg.estimated
-    assert updates[0].correction_mm > 5.0  # the first accepted estimate corrects the prior
+    accepted = [u for u in updates if u.accepted]
+    assert accepted and reg.estimated and reg.confirmed
+    assert accepted[0].correction_mm > 5.0  # the first accepted estimate corrects the prior
+    # Once the calibration is shown wrong, every well-conditioned estimate refines it.
+    assert updates[-1].accepted
     moved_mm, _ = correction(T_TRUE, reg.T_base_camera, apply(T_TRUE, camera))
     assert moved_mm < 1.5
     assert set(updates[-1].as_dict()) >= {"rms_mm", "correction_mm", "correction_deg", "pairs"}
@@ -112,7 +115,9 @@ def test_the_estimate_follows_a_scope_that_moves():
     for i, c in enumerate(camera):
         reg.add(c, apply(T_TRUE, c), 0.1 * i)
         reg.update(0.1 * i)
-    assert reg.estimated
+    # An exact prior is confirmed, not replaced.
+    assert reg.confirmed and not reg.estimated
+    assert np.array_equal(reg.T_base_camera, T_TRUE)
     # The scope slides 8 mm sideways and 4 mm in (unannounced): the newest pairs disagree.
     T_moved = T_TRUE @ make_transform(np.eye(3), [0.008, 0.0, 0.004])
     moved_seen = False

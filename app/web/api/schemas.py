@@ -121,6 +121,9 @@ class RegistrationView(_Out):
                                               "in the image, the calibration its prior")
     source: Literal["prior", "estimated"] = Field(description="where the transform in use "
                                                   "comes from")
+    confirmed: bool = Field(False, description="a well-conditioned estimate has agreed with "
+                            "the transform in use (within 1 mm where the tool works) or "
+                            "replaced it")
     pairs: int = Field(description="sightings of the tool paired with measured_cp, kept")
     rms_mm: float | None = None
     sigma_mm: float | None = Field(None, description="the estimate's 1-sigma where the tool "
