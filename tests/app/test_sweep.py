@@ -16,7 +16,7 @@ import pytest
 
 from app.cli import main
 from app.lab.sweep import ResultStore
-from app.lab.sweep_spec import SpecError, parse_spec
+from app.lab.sweep_spec import SpecError, build, load_spec, parse_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = """
@@ -58,6 +58,21 @@ def test_a_spec_is_checked_before_anything_runs():
     for data, message in cases:
         with pytest.raises(SpecError, match=message):
             parse_spec(data)
+
+
+def test_every_shipped_spec_builds_its_trials():
+    """The specs in docs/sweeps/ that the docs tell a user to run: each parses, and each of
+    its points builds the trial it names (a field renamed in TrialConfig fails here)."""
+    from sim.trial import TrialConfig
+
+    specs = sorted((Path(__file__).parents[2] / "docs" / "sweeps").glob("*.toml"))
+    assert specs
+    for path in specs:
+        tasks = load_spec(path).tasks()
+        assert tasks, path
+        for task in tasks:
+            (config,) = build(task.kind, task.params, task.seed)
+            assert isinstance(config, TrialConfig) and config.seed == task.seed, path
 
 
 def test_the_key_does_not_depend_on_the_order_things_are_listed():
