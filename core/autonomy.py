@@ -337,6 +337,7 @@ class AutonomyLoop:
         self.fault: str | None = None
         self.fault_cause: FaultCause | None = None
         self.interrupted: str | None = None  # why the last execution was stopped, not a fault
+        self._valve_stuck: str | None = None  # the valve would not close: held for good
         self._last_gap_s = 0.0
         self.reference: _Reference | None = None
         self._ids = itertools.count(1)
@@ -426,13 +427,19 @@ class AutonomyLoop:
         """Stop the arm now. Returns True if an execution was running (it ends, aborted)."""
         now = self.clock.now_s()
         executing = self.phase is Phase.EXECUTING and self.controller is not None
-        self._hold_arm()  # first: the arm stops before anything is recorded
+        refused = self._hold_arm()  # first: the arm stops before anything is recorded
         self.resting = False
         if executing:
             self.metrics.aborted = True
             self._end_execution(now)
         self._set_valve(False, now)
         self._emit("abort", now, reason=reason, was_executing=executing)
+        if refused is not None and self.phase is not Phase.DONE:
+            # The arm would not hold: nothing more is proposed until a person has looked.
+            self.phase = Phase.HOLDING
+            self.proposal = None
+            self.fault, self.fault_cause = f"{reason}, and {refused}", FaultCause.ARM
+            self._emit("fault", now, reason=self.fault, cause=str(FaultCause.ARM))
         return executing
 
     def camera_moved(self, T_old_new: np.ndarray, source: str = "ecm") -> None:  # noqa: N803
@@ -482,6 +489,8 @@ class AutonomyLoop:
         ENABLED)."""
         if self.phase is not Phase.HOLDING or self.fault is None:
             return "the loop is not holding on a fault: nothing to resume"
+        if self._valve_stuck is not None:
+            return f"a {FaultCause.VALVE} hold needs a person at the rig: {self._valve_stuck}"
         cause, c, now = self.fault_cause, self.config, self.clock.now_s()
         if cause not in RESUMABLE:
             return f"a {cause} hold needs a person at the rig: {self.fault}"
@@ -583,10 +592,15 @@ class AutonomyLoop:
         self.phase = Phase.HOLDING
         self.fault = reason if refused is None else f"{reason}; {refused}"
         self.fault_cause = cause
+        if self._valve_stuck is not None and self._valve_stuck not in self.fault:
+            self.fault, self.fault_cause = f"{self.fault}; {self._valve_stuck}", FaultCause.VALVE
         self.metrics.faults += 1
         self._emit("fault", now, reason=self.fault, cause=str(cause))
 
     def _set_valve(self, is_open: bool, now: float) -> bool:
+        """Open or close the valve; False if it would not open. One that will not close
+        holds the loop for good (VALVE: a person must see to it): the arm, held before any
+        close, stays held, and nothing is executed again."""
         if self.valve.is_open == is_open:
             return True
         try:
@@ -595,7 +609,11 @@ class AutonomyLoop:
             self._emit("valve", now, open=is_open, ok=False, error=str(error))
             if is_open:
                 return False
-            self.fault = f"the suction valve did not close: {error}"
+            self._valve_stuck = f"the suction valve did not close: {error}"
+            if self.phase is not Phase.DONE:
+                self.phase = Phase.HOLDING
+            self.fault, self.fault_cause = self._valve_stuck, FaultCause.VALVE
+            self._emit("fault", now, reason=self.fault, cause=str(FaultCause.VALVE))
             return True
         self._emit("valve", now, open=is_open, ok=True)
         return True
@@ -638,6 +656,13 @@ class AutonomyLoop:
                 controller.start(proposal.waypoints_base_m)
             except ValueError as error:  # IKError included: nothing moves; detect again
                 self._decline(str(error), now)
+                return
+            except Exception as error:  # noqa: BLE001 - the arm's own (a CRTK timeout)
+                # Nothing was sent (start only checks), but the arm did not answer as it
+                # should: held, to be sure, and the proposal declined with why.
+                refused = self._hold_arm()
+                self._decline(f"the arm did not answer: {type(error).__name__}: {error}"
+                              + (f"; {refused}" if refused else ""), now)
                 return
             if not self._set_valve(True, now):
                 self._fault("the suction valve did not open", now, FaultCause.VALVE)
@@ -798,7 +823,8 @@ class AutonomyLoop:
                   f"{turned_deg:.1f} deg (limit {limit:g} mm)")
         if self.phase is Phase.EXECUTING:
             self._halt(now)  # first: the arm stops where it is
-            self.phase = Phase.DETECTING
+            if self._valve_stuck is None:
+                self.phase = Phase.DETECTING
             self.interrupted = reason
             self.metrics.registration_holds += 1
             self._emit("registration_hold", now, reason=reason, correction_mm=moved_mm,

@@ -147,14 +147,27 @@ class DeadMan:
         self._thread.join(timeout=2.0)
 
     def _run(self) -> None:
+        unreadable = False
         while not self._stop.wait(self.period_s):
+            age = self.heartbeats.age_s()
             try:
                 executing = self.supervisor.state().get("phase") == "EXECUTING"
-            except Exception:  # noqa: BLE001 - an engine gone is the engine watch's business
-                continue
-            age = self.heartbeats.age_s()
+                unreadable = False
+            except Exception as error:  # noqa: BLE001 - then it may be executing
+                # A state that cannot be read may hide an execution: with nobody answering,
+                # the abort is asked for anyway (it says "nothing is executing" if so).
+                if not unreadable:
+                    log.error("the dead-man cannot read the supervisor's state (%s: %s); "
+                              "with no dashboard answering it aborts regardless",
+                              type(error).__name__, error)
+                unreadable, executing = True, True
             if executing and age > self.limit_s:
-                result = self.supervisor.abort(ACTOR)
+                try:
+                    result = self.supervisor.abort(ACTOR)
+                except Exception:  # noqa: BLE001 - it asks again next period, never gives up
+                    log.exception("the dead-man's abort failed; it tries again in %.2f s",
+                                  self.period_s)
+                    continue
                 if result.get("aborted"):
                     seen = "never" if age == float("inf") else f"{age:.2f} s ago"
                     log.warning("no surgeon's dashboard has answered (last %s): the arm holds "

@@ -130,6 +130,75 @@ def test_a_valve_that_fails_keeps_the_arm_still():
     assert [e.detail.get("ok") for e in loop.events if e.kind == "valve"] == [False]
 
 
+def _steps(loop, clock, n: int) -> None:
+    for _ in range(n):
+        clock.t_s += 0.01
+        loop.step()
+
+
+def test_a_valve_that_will_not_close_holds_the_arm_for_good():
+    """Aborted mid-path, the valve refuses to close: the arm is held (first), the loop holds
+    on a VALVE fault that no resume clears, and the closed loop never executes again, though
+    its hook approves everything."""
+    loop, clock, arm = make_loop(mode="closed-loop", valve=FakeValve(fail_close=True))
+    run(loop, clock, executing)
+    loop.abort("aborted by a test")
+    assert arm.calls[-1][0] == "hold"
+    assert loop.phase is Phase.HOLDING and "did not close" in loop.fault
+    assert "needs a person" in loop.resume("surgeon")
+    sent = len(arm.servos)
+    _steps(loop, clock, 300)
+    assert len(arm.servos) == sent and loop.phase is Phase.HOLDING
+    assert "execute" not in kinds(loop)[kinds(loop).index("abort"):]
+
+
+def test_a_valve_that_will_not_close_at_a_fault_is_named_in_it():
+    loop, clock, arm = make_loop(fail_after=10, valve=FakeValve(fail_close=True))
+    run(loop, clock, lambda lp: lp.fault is not None)
+    assert "FAULT" in loop.fault and "did not close" in loop.fault
+    assert "needs a person" in loop.resume("surgeon")
+
+
+def test_an_arm_that_does_not_answer_at_approval_declines_the_proposal():
+    """A CRTK timeout (a RuntimeError) while the trajectory is checked: step() does not
+    raise; the proposal is declined with why, the arm told to hold, nothing streamed."""
+    loop, clock, arm = make_loop(hook=wait)
+    run(loop, clock, lambda lp: lp.phase is Phase.PROPOSED)
+
+    def timeout():
+        raise TimeoutError("no operating_state from /PSM1 within 1.0 s")
+    arm.operating_state = timeout
+    loop.hook = auto_approve
+    loop.step()
+    declined = [e for e in loop.events if e.kind == "declined"]
+    assert declined and "did not answer" in declined[-1].detail["reason"]
+    assert "TimeoutError" in declined[-1].detail["reason"]
+    assert loop.phase is Phase.DETECTING and arm.servos == [] and arm.holds >= 1
+
+
+def test_an_abort_the_arm_refuses_to_hold_for_holds_the_loop():
+    loop, clock, arm = make_loop(mode="closed-loop", hook=wait)
+    run(loop, clock, lambda lp: lp.phase is Phase.PROPOSED)
+
+    def refuse():
+        raise RuntimeError("hold refused: no answer")
+    arm.hold = refuse
+    loop.abort("aborted by a test")
+    assert loop.phase is Phase.HOLDING and "hold() refused" in loop.fault
+    assert loop.proposal is None and kinds(loop)[-1] == "fault"
+
+
+def test_an_arm_that_faults_while_the_tool_rests_is_held_and_recorded():
+    loop, clock, arm = make_loop(mode="closed-loop", hook=wait)
+    loop.hook = auto_approve
+    run(loop, clock, lambda lp: lp.resting)
+    loop.hook = wait
+    arm.state = OperatingState.FAULT
+    run(loop, clock, lambda lp: lp.fault is not None, max_steps=50)
+    assert loop.phase is Phase.HOLDING and not loop.resting
+    assert kinds(loop)[-1] == "fault" and not loop.valve.is_open
+
+
 def test_a_late_tick_on_the_wall_clock_holds():
     loop, clock, arm = make_loop(realtime=True)
     run(loop, clock, executing)

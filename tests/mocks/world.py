@@ -91,12 +91,14 @@ class FlatDepth(DepthSource):
 
 
 class FakeValve(SuctionValve):
-    def __init__(self, fail: bool = False) -> None:
-        self.fail, self._open, self.commands = fail, False, []
+    """`fail`: no command takes; `fail_close`: it opens, then will not close."""
+
+    def __init__(self, fail: bool = False, fail_close: bool = False) -> None:
+        self.fail, self.fail_close, self._open, self.commands = fail, fail_close, False, []
 
     def set_open(self, is_open: bool) -> None:
         self.commands.append(is_open)
-        if self.fail:
+        if self.fail or (self.fail_close and not is_open):
             raise ValveError("no answer from the valve's I/O")
         self._open = is_open
 
