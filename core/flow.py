@@ -13,82 +13,23 @@ threads.
 
 from __future__ import annotations
 
-import abc
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar, Union
+from typing import Union
 
 import cv2
 import numpy as np
 
-if TYPE_CHECKING:
-    from core.flow_cnn import CNNParams
-
-FlowField = np.ndarray  # float32 (h, w, 2): (dx, dy) px per frame, frames[-2] -> frames[-1]
+from core.flow_base import MIN_SIDE_PX, FlowEstimator
+from core.flow_cnn import CNNFlow, CNNParams
 
 # The names make_flow accepts. "cnn" is the learned backend of core.flow_cnn (torch,
 # imported only when that backend computes a flow).
 FLOW_BACKENDS: tuple[str, ...] = ("dis", "farneback", "lk", "cnn")
 
-_MIN_SIDE = 8  # smallest image side (px) any backend accepts
-
 _DIS_PRESETS = {p: getattr(cv2, f"DISOPTICAL_FLOW_PRESET_{p.upper()}")
                 for p in ("ultrafast", "fast", "medium")}
-
-
-class FlowEstimator(abc.ABC):
-    """Estimates dense optical flow from the last ``num_frames`` frames.
-
-    Attributes:
-        name: Backend name as accepted by :func:`make_flow`.
-        num_frames: How many consecutive frames :meth:`estimate` reads (``l`` in
-            the paper); the flow is always that from ``frames[-2]`` to ``frames[-1]``.
-    """
-
-    name: ClassVar[str]
-    num_frames: ClassVar[int] = 2
-
-    @abc.abstractmethod
-    def estimate(self, frames: Sequence[np.ndarray]) -> np.ndarray:
-        """Estimate the flow from ``frames[-2]`` to ``frames[-1]``.
-
-        Args:
-            frames: Exactly ``num_frames`` grayscale ``uint8`` images of one shape
-                ``(h, w)``, oldest first, each side at least 8 px.
-
-        Returns:
-            C-contiguous ``float32`` array ``(h, w, 2)``: (dx, dy) in pixels per frame.
-
-        Raises:
-            ValueError: If the frames do not meet the above.
-        """
-
-    def _check(self, frames: Sequence[np.ndarray], min_side: int = _MIN_SIDE) -> list[np.ndarray]:
-        """Validate ``frames``; return them as C-contiguous arrays (no copy if already so)."""
-        n = self.num_frames
-        if isinstance(frames, np.ndarray) and frames.ndim < 3:
-            raise ValueError(f"{self.name}: pass a sequence of {n} frames, not one array.")
-        if len(frames) != n:
-            raise ValueError(f"{self.name}: expected exactly {n} frames, got {len(frames)}; "
-                             f"pass the last {n} frames, oldest first.")
-        for i, f in enumerate(frames):
-            if not isinstance(f, np.ndarray):
-                problem = f"is a {type(f).__name__}, not a numpy array"
-            elif f.ndim != 2:
-                problem = (f"has shape {f.shape}, not (h, w); convert colour frames with "
-                           "cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)")
-            elif f.dtype != np.uint8:
-                problem = (f"has dtype {f.dtype}, not uint8; convert it with "
-                           "np.clip(frame, 0, 255).astype(np.uint8)")
-            elif f.shape != frames[0].shape:
-                problem = f"has shape {f.shape} but frame 0 has {frames[0].shape}"
-            elif min(f.shape) < min_side:
-                problem = f"of shape {f.shape} is too small: sides must be at least {min_side} px"
-            else:
-                continue
-            raise ValueError(f"{self.name}: frame {i} {problem}.")
-        return [np.ascontiguousarray(f) for f in frames]
 
 
 def _check_int(owner: str, field: str, value: int | None, minimum: int) -> None:
@@ -143,7 +84,7 @@ class DISFlow(FlowEstimator):
             if (value := getattr(params, field)) is not None:  # e.g. setPatchSize(value)
                 getattr(dis, "set" + field.title().replace("_", ""))(value)
         # OpenCV needs max(h, w) > sqrt(2) * patch_size; require 1.5 * patch_size on both sides.
-        self._min_side = max(_MIN_SIDE, math.ceil(1.5 * dis.getPatchSize()))
+        self._min_side = max(MIN_SIDE_PX, math.ceil(1.5 * dis.getPatchSize()))
 
     def estimate(self, frames: Sequence[np.ndarray]) -> np.ndarray:
         """See :meth:`FlowEstimator.estimate`; sides must also be >= 1.5 * patch_size."""
@@ -245,7 +186,7 @@ class LucasKanadeFlow(FlowEstimator):
         """See :meth:`FlowEstimator.estimate`."""
         f = self._check(frames)
         pyr0, pyr1 = [f[-2].astype(np.float32)], [f[-1].astype(np.float32)]  # 0..255
-        while len(pyr0) < self.params.levels and min(pyr0[-1].shape) >= 2 * _MIN_SIDE:
+        while len(pyr0) < self.params.levels and min(pyr0[-1].shape) >= 2 * MIN_SIDE_PX:
             pyr0.append(cv2.pyrDown(pyr0[-1]))
             pyr1.append(cv2.pyrDown(pyr1[-1]))
         u, v = np.zeros_like(pyr0[-1]), np.zeros_like(pyr0[-1])
@@ -304,16 +245,14 @@ class LucasKanadeFlow(FlowEstimator):
 
 
 def _registry() -> tuple[dict[str, type[FlowEstimator]], dict[str, type]]:
-    """Backend classes and their parameter classes by name. core.flow_cnn is imported here,
-    not at the top: it imports this module (it imports no torch itself)."""
-    from core.flow_cnn import CNNFlow, CNNParams
-
+    """Backend classes and their parameter classes by name (core.flow_cnn imports no torch
+    until its backend computes a flow)."""
     return ({"dis": DISFlow, "farneback": FarnebackFlow, "lk": LucasKanadeFlow, "cnn": CNNFlow},
             {"dis": DISParams, "farneback": FarnebackParams, "lk": LucasKanadeParams,
              "cnn": CNNParams})
 
 
-FlowParams = Union[DISParams, FarnebackParams, LucasKanadeParams, "CNNParams"]  # noqa: UP007
+FlowParams = Union[DISParams, FarnebackParams, LucasKanadeParams, CNNParams]  # noqa: UP007
 
 
 def check_flow_params(name: str, params: FlowParams | None) -> None:

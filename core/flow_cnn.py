@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from core.flow import FlowEstimator
+from core.flow_base import FlowEstimator
 
 __all__ = ["CNNFlow", "CNNParams", "SHIPPED_WEIGHTS", "decode", "encode", "forward",
            "init_params", "load_weights", "save_weights"]
