@@ -381,6 +381,15 @@ class Calibration:
         return Calibration(K, width_px, height_px, self.T_base_camera, self.workspace_min_m,
                            self.workspace_max_m, self.baseline_mm)
 
+    @classmethod
+    def nominal(cls, width_px: int, height_px: int) -> Calibration:
+        """A plain guess for a camera nobody calibrated: a ~53 deg horizontal field of view,
+        centred, no registration (enough to draw and to advise; nothing is lifted to 3D)."""
+        f = float(width_px)
+        K = np.array([[f, 0.0, (width_px - 1) / 2], [0.0, f, (height_px - 1) / 2],
+                      [0.0, 0.0, 1.0]])
+        return cls(K, width_px, height_px)
+
     def to_dict(self) -> dict:
         return {"K": self.K.tolist(), "width_px": self.width_px, "height_px": self.height_px,
                 "T_base_camera_m": None if self.T_base_camera is None

@@ -114,8 +114,7 @@ class RosSession:
             return dataclasses.replace(registration, K=K, width_px=width, height_px=height,
                                        baseline_mm=baseline or registration.baseline_mm)
         if registration is None:
-            from app.web.session import _calibration
-            return _calibration(None, width, height)
+            return Calibration.nominal(width, height)
         if (registration.width_px, registration.height_px) != (width, height):
             registration = registration.scaled(width, height)
         return registration

@@ -345,9 +345,7 @@ def _calibration(path: str | None, width: int, height: int) -> Calibration:
         if (calibration.width_px, calibration.height_px) != (width, height):
             calibration = calibration.scaled(width, height)
         return calibration
-    f = float(width)  # a ~53 deg horizontal field of view: only drawing needs it
-    K = np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
-    return Calibration(K, width, height)
+    return Calibration.nominal(width, height)
 
 
 def make_session(request: TrialRequest, spec: SourceSpec, veto_cooldown_s: float):
