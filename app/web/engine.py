@@ -119,9 +119,9 @@ def _engine_main(settings: Settings, commands, out, aborts) -> None:  # pragma: 
     # Ctrl-C reaches the whole process group: the server stops the engine in order, so the
     # engine itself ignores SIGINT (no traceback from a second process).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from app.web.serve import make_view
     from app.web.store import Store
     from app.web.supervisor import Supervisor
+    from app.web.view import make_view
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     try:

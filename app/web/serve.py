@@ -98,23 +98,6 @@ def _cmd(args: argparse.Namespace) -> int:
     return serve(settings)
 
 
-def make_view(settings: Settings):
-    """The 3D view and its viser server, or (None, None) when settings.viser_port is 0."""
-    if not settings.viser_port:
-        return None, None
-    import functools
-
-    from app.web.scene3d import FieldView3D, ViewParams, start_viser
-    from app.web.view_gate import view_key
-
-    # Loopback only, whatever --host says, and gated: viser answers only the app's /viser/,
-    # which needs the token (app.web.api.viser_proxy, app.web.view_gate).
-    viser_server = start_viser("127.0.0.1", settings.viser_port, key=view_key(settings.token))
-    factory = functools.partial(FieldView3D, params=ViewParams(
-        show_image=settings.show_3d_image))
-    return _LazyView(viser_server, factory), viser_server
-
-
 def build(settings: Settings, engine: bool = True):
     """The app, not yet running, and the 3D view's server when it lives in this process.
 
@@ -126,6 +109,7 @@ def build(settings: Settings, engine: bool = True):
     from app.web.frames import FrameHub
     from app.web.store import Store
     from app.web.supervisor import Supervisor
+    from app.web.view import make_view
 
     if engine:
         return create_app(settings, EngineClient(settings)), None
@@ -134,23 +118,6 @@ def build(settings: Settings, engine: bool = True):
                             settings.cooldown_s, view=view, spec=settings.spec)
     port = viser_server.get_port() if viser_server is not None else None
     return create_app(settings, supervisor, viser_port=port), viser_server
-
-
-class _LazyView:
-    """The 3D view, built from the first trial it is shown."""
-
-    def __init__(self, server, factory) -> None:
-        self.server, self.factory, self.view = server, factory, None
-
-    def reset(self, trial) -> None:
-        if self.view is None:
-            self.view = self.factory(self.server, trial)
-        else:
-            self.view.reset(trial)
-
-    def update(self, trial) -> None:
-        if self.view is not None:
-            self.view.update(trial)
 
 
 def serve(settings: Settings) -> int:

@@ -145,7 +145,7 @@ def test_an_ungated_view_stays_open_beside_a_gated_one():
 def test_no_3d_image_keeps_the_frame_off_the_view(tmp_path):
     settings = Settings(token=TOKEN, db_path=str(tmp_path / "r.db"), viser_port=0,
                         show_3d_image=False)
-    from app.web.serve import make_view
+    from app.web.view import make_view
 
     assert make_view(settings) == (None, None)  # no port: no view at all
     with socket.socket() as s:

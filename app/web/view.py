@@ -1,0 +1,43 @@
+"""The 3D view's factory: the viser server (loopback only, gated by the app's token) and a
+view of the simulated field built from the first trial it is shown. Used by the engine
+process and by an in-process server alike; `app.web.scene3d` (viser) loads only here."""
+
+from __future__ import annotations
+
+from app.web.settings import Settings
+
+__all__ = ["make_view"]
+
+
+def make_view(settings: Settings):
+    """The 3D view and its viser server, or (None, None) when settings.viser_port is 0."""
+    if not settings.viser_port:
+        return None, None
+    import functools
+
+    from app.web.scene3d import FieldView3D, ViewParams, start_viser
+    from app.web.view_gate import view_key
+
+    # Loopback only, whatever --host says, and gated: viser answers only the app's /viser/,
+    # which needs the token (app.web.api.viser_proxy, app.web.view_gate).
+    viser_server = start_viser("127.0.0.1", settings.viser_port, key=view_key(settings.token))
+    factory = functools.partial(FieldView3D, params=ViewParams(
+        show_image=settings.show_3d_image))
+    return _LazyView(viser_server, factory), viser_server
+
+
+class _LazyView:
+    """The 3D view, built from the first trial it is shown."""
+
+    def __init__(self, server, factory) -> None:
+        self.server, self.factory, self.view = server, factory, None
+
+    def reset(self, trial) -> None:
+        if self.view is None:
+            self.view = self.factory(self.server, trial)
+        else:
+            self.view.reset(trial)
+
+    def update(self, trial) -> None:
+        if self.view is not None:
+            self.view.update(trial)
