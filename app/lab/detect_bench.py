@@ -15,6 +15,8 @@ import numpy as np
 
 from app.lab.composite_bench import REAL_FRAMES, clip_seed, composite_clip
 from app.lab.evaluation import METHODS, score_stream
+from app.lab.executor import Task, execute
+from app.lab.params import SpecError, configure
 from app.lab.real_bench import SHARED_REAL, VIDEO_SUFFIXES
 from core import PipelineConfig
 from sim.field import SurgicalField, record
@@ -121,11 +123,44 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
             "seeds": BENCH_SEEDS, "frames": frames}
 
 
+def detect_config(params: dict, seed: int) -> tuple[str, int, PipelineConfig]:
+    """A detection task's (scene, frames, pipeline) from its `detect.*` and `pipeline.*`
+    parameters (app.lab.params); SpecError for one that does not fit."""
+    from core.flow import FLOW_BACKENDS
+
+    pipeline, _, detect = configure("detect", params)
+    if detect["scene"] not in ALL_SCENES:
+        raise SpecError(f"detect.scene {detect['scene']!r} is not a scene; choose one of "
+                        f"{', '.join(ALL_SCENES)}")
+    if detect["flow"] is not None:
+        if detect["flow"] not in FLOW_BACKENDS:
+            raise SpecError(f"detect.flow {detect['flow']!r}: choose one of "
+                            f"{', '.join(FLOW_BACKENDS)}")
+        pipeline = pipeline.with_flow(detect["flow"])
+    if not isinstance(detect["frames"], int) or detect["frames"] < 2:
+        raise SpecError(f"detect.frames must be an integer >= 2, got {detect['frames']!r}")
+    return detect["scene"], detect["frames"], pipeline
+
+
+def run_detect_task(task: Task) -> dict:
+    """One detection task's stream, scored here: mean, median and per-frame IoU of each
+    method (the threshold's prefixed `threshold_`)."""
+    scene, frames, config = detect_config(task.params, task.seed)
+    images, truth = scene_frames(scene, frames, variant=task.seed)
+    out = {}
+    for method, values in score_stream(images, truth, config).items():
+        iou = np.array([values[t] for t in sorted(values)])
+        prefix = "" if method == "pipeline" else f"{method}_"
+        out[f"{prefix}mean_iou"] = float(iou.mean())
+        out[f"{prefix}median_iou"] = float(np.median(iou))
+        out[f"{prefix}per_frame_iou"] = [float(v) for v in iou]
+    return out
+
+
 def _on_workers(config: PipelineConfig, flows, scenes, frames, observations, workers,
                 on_step) -> dict:
-    """{(scene, flow, observation): {method: {frame: IoU}}} from the sweep machinery."""
-    from app.lab.sweep import execute
-    from app.lab.sweep_spec import Task
+    """{(scene, flow, observation): {method: {frame: IoU}}} from tasks on Ray
+    (app.lab.executor)."""
 
     presets = {"default": PipelineConfig(), "paper": PipelineConfig.paper()}
     preset = next((name for name, c in presets.items()
@@ -150,7 +185,7 @@ def _on_workers(config: PipelineConfig, flows, scenes, frames, observations, wor
         if on_step:
             on_step(f"{p['detect.scene']}/{variant(p['detect.flow'], p['pipeline.observation'])}")
 
-    execute(tasks, on_result, workers=workers)
+    execute(tasks, on_result, run_detect_task, workers=workers)
     return out
 
 

@@ -8,6 +8,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from app.lab.executor import Task, execute
+from app.lab.params import SpecError, configure
 from core import PipelineConfig
 from sim.trial import Trial, TrialConfig
 
@@ -38,11 +40,27 @@ def _changes(base: TrialConfig) -> dict:
     return out
 
 
+def suction_config(params: dict, seed: int) -> tuple[TrialConfig]:
+    """A suction task's trial: BENCH_CONFIG at `seed` with its `trial.*` and `pipeline.*`
+    parameters (app.lab.params); SpecError for one that does not fit."""
+    pipeline, trial, _ = configure("suction", params, dataclasses.replace(BENCH_CONFIG,
+                                                                          seed=seed))
+    if "trial.pipeline" in params or "trial.seed" in params:
+        raise SpecError("set the pipeline as pipeline.* and the seeds as seeds = [...], "
+                        "not trial.pipeline or trial.seed")
+    return (dataclasses.replace(trial, pipeline=pipeline),)
+
+
+def run_suction_task(task: Task) -> dict:
+    """One suction task's trial, run here: its metrics."""
+    (config,) = suction_config(task.params, task.seed)
+    with Trial(config) as trial:
+        return trial.run().as_dict()
+
+
 def _trials_on_workers(base: TrialConfig, trials: int, modes: Sequence[str],
                        injections: Sequence[str], workers: int, on_trial) -> dict:
-    """Every trial as a task of the sweep machinery (app.lab.sweep, on Ray)."""
-    from app.lab.sweep import execute
-    from app.lab.sweep_spec import Task
+    """Every trial as a task on Ray (app.lab.executor)."""
 
     fixed = _changes(base)
     tasks = [Task("suction", {**fixed, "trial.injection": injection, "trial.mode": mode}, seed)
@@ -58,7 +76,7 @@ def _trials_on_workers(base: TrialConfig, trials: int, modes: Sequence[str],
             on_trial(task.params["trial.mode"], task.params["trial.injection"], task.seed,
                      outcome["metrics"])
 
-    execute(tasks, on_result, workers=workers)
+    execute(tasks, on_result, run_suction_task, workers=workers)
     return {(t.params["trial.mode"], t.params["trial.injection"], t.seed): results[t.key]
             for t in tasks}
 

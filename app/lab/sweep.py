@@ -10,15 +10,15 @@ is done and a crash loses only the tasks that were running. Ray is imported here
 from __future__ import annotations
 
 import json
-import os
 import sqlite3
 import subprocess
 import time
-from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from app.io.progress import Progress
-from app.lab.sweep_spec import SweepSpec, Task, build
+from app.lab.executor import Task, execute
+from app.lab.kinds import run_task
+from app.lab.sweep_spec import SweepSpec
 
 __all__ = ["ResultStore", "commit", "execute", "run_sweep", "run_task"]
 
@@ -106,101 +106,6 @@ class ResultStore:
         return dict(self._db.execute("SELECT key, COUNT(*) FROM runs GROUP BY key"))
 
 
-def run_task(task: Task) -> dict:
-    """Run one task in this process: {"status", "metrics" | "error", "seconds"}."""
-    tic = time.perf_counter()
-    try:
-        metrics = _suction(task) if task.kind == "suction" else _detect(task)
-    except Exception as error:  # a failed point is a result, not the sweep's end
-        return {"status": "failed", "error": f"{type(error).__name__}: {error}",
-                "seconds": time.perf_counter() - tic}
-    return {"status": "ok", "metrics": metrics, "seconds": time.perf_counter() - tic}
-
-
-def _suction(task: Task) -> dict:
-    from sim.trial import Trial
-
-    (config,) = build(task.kind, task.params, task.seed)
-    with Trial(config) as trial:
-        return trial.run().as_dict()
-
-
-def _detect(task: Task) -> dict:
-    import numpy as np
-
-    from app.lab.detect_bench import scene_frames
-    from app.lab.evaluation import score_stream
-
-    scene, frames, config = build(task.kind, task.params, task.seed)
-    images, truth = scene_frames(scene, frames, variant=task.seed)
-    scores = score_stream(images, truth, config)
-    out = {}
-    for method, values in scores.items():
-        iou = np.array([values[t] for t in sorted(values)])
-        prefix = "" if method == "pipeline" else f"{method}_"
-        out[f"{prefix}mean_iou"] = float(iou.mean())
-        out[f"{prefix}median_iou"] = float(np.median(iou))
-        out[f"{prefix}per_frame_iou"] = [float(v) for v in iou]
-    return out
-
-
-def execute(tasks: Sequence[Task], on_result: Callable[[Task, dict], None], *,
-            workers: int | None = None, address: str | None = None,
-            progress: Progress | None = None) -> None:
-    """Run the tasks on Ray, calling on_result(task, outcome) in this process as each one
-    finishes. A local Ray of `workers` CPUs is started and stopped here unless `address`
-    names a running cluster; at most `workers` tasks run at once either way."""
-    import ray
-
-    if not tasks:
-        return
-    started = not ray.is_initialized()
-    if started:
-        # The driver's own environment reaches the workers: this checkout on sys.path.
-        root = str(Path(__file__).resolve().parents[2])
-        env = {"env_vars": {"PYTHONPATH": os.pathsep.join(
-            p for p in (root, os.environ.get("PYTHONPATH")) if p)}}
-        # "local": a Ray of this command's own, even where another runs on the machine.
-        kwargs = {"address": address or "local", "runtime_env": env,
-                  "include_dashboard": False, "logging_level": "ERROR", "log_to_driver": False}
-        if address is None:
-            kwargs["num_cpus"] = workers or os.cpu_count() or 1
-        ray.init(**kwargs)
-    try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
-        limit = workers or int(ray.cluster_resources().get("CPU", 1))
-        waiting, running, tic = list(tasks), {}, time.perf_counter()
-        done = failed = 0
-
-        def fill() -> None:
-            while waiting and len(running) < limit:
-                task = waiting.pop(0)
-                running[remote.remote(task)] = task
-
-        fill()
-        while running:
-            ready, _ = ray.wait(list(running), num_returns=1)
-            for ref in ready:
-                task = running.pop(ref)
-                try:
-                    outcome = ray.get(ref)
-                except Exception as error:  # the worker itself died
-                    outcome = {"status": "failed", "error": f"{type(error).__name__}: {error}"}
-                on_result(task, outcome)
-                done += 1
-                failed += outcome["status"] == "failed"
-                fill()
-                if progress is not None:
-                    rate = done / max(time.perf_counter() - tic, 1e-9)
-                    left = (len(waiting) + len(running)) / rate
-                    progress.label = (f"sweep ({len(running)} running, {failed} failed, "
-                                      f"~{left / 60:.0f} min left)")
-                    progress.advance()
-    finally:
-        if started:
-            ray.shutdown()
-
-
 def run_sweep(spec: SweepSpec, out: Path, *, workers: int | None = None,
               address: str | None = None, resume: bool = False, stream=None) -> dict:
     """Run a sweep into `out`; returns {"ran", "skipped", "failed", "seconds"}."""
@@ -220,7 +125,8 @@ def run_sweep(spec: SweepSpec, out: Path, *, workers: int | None = None,
             failed += outcome["status"] == "failed"
 
         with Progress("sweep", len(tasks), stream=stream, unit="tasks") as bar:
-            execute(tasks, on_result, workers=workers, address=address, progress=bar)
+            execute(tasks, on_result, run_task, workers=workers, address=address,
+                    progress=bar)
         return {"ran": len(tasks), "skipped": len(spec.tasks()) - len(tasks), "failed": failed,
                 "seconds": time.perf_counter() - tic}
     finally:

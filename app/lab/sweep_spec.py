@@ -14,43 +14,24 @@ order the spec lists things in.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import itertools
-import json
 import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["KINDS", "MAX_TASKS", "SpecError", "SweepSpec", "Task", "load_spec", "parse_spec"]
+from app.lab.executor import Task
+from app.lab.kinds import KINDS, build
+from app.lab.params import SpecError
 
-KINDS = ("suction", "detect")
+__all__ = ["KINDS", "MAX_TASKS", "SpecError", "SweepSpec", "Task", "build", "load_spec",
+           "parse_spec"]
+
 # The most tasks (points x seeds) a spec may hold: every task's configuration is built
 # before anything runs, so a bigger grid is refused before a single point is built (1.6e9
 # points once filled the memory). 10,000 suction trials are about 60 CPU-hours.
 MAX_TASKS = 10_000
-DETECT_FIELDS = ("scene", "flow", "frames", "preset")
-
-
-class SpecError(ValueError):
-    """A sweep specification that cannot run, with the sentence that says why."""
-
-
-@dataclass(frozen=True)
-class Task:
-    """One point of the grid at one seed."""
-
-    kind: str
-    params: dict[str, Any]  # dotted name -> value, the grid's and the fixed ones
-    seed: int
-
-    @property
-    def key(self) -> str:
-        """The config hash: kind, parameters and seed, canonically."""
-        text = json.dumps({"kind": self.kind, "params": self.params, "seed": self.seed},
-                          sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -147,70 +128,3 @@ def parse_spec(data: dict) -> SweepSpec:
     for point in spec.points():
         build(kind, point, seeds[0])
     return spec
-
-
-def _replace(obj: Any, path: list[str], value: Any, where: str) -> Any:
-    """obj with the field at `path` (nested dataclasses) set to value."""
-    if not dataclasses.is_dataclass(obj):
-        raise SpecError(f"{where}: {type(obj).__name__} has no fields")
-    names = [f.name for f in dataclasses.fields(obj)]
-    if path[0] not in names:
-        raise SpecError(f"{where}: {type(obj).__name__} has no field {path[0]!r}; "
-                        f"it has {', '.join(names)}")
-    current = getattr(obj, path[0])
-    if len(path) > 1:
-        value = _replace(current, path[1:], value, where)
-    elif isinstance(current, tuple) and isinstance(value, list):
-        value = tuple(value)
-    try:
-        return dataclasses.replace(obj, **{path[0]: value})
-    except (TypeError, ValueError) as error:
-        raise SpecError(f"{where} = {value!r}: {error}") from None
-
-
-def build(kind: str, params: dict[str, Any], seed: int):
-    """The task's configuration: (TrialConfig,) for suction, (scene, frames, PipelineConfig)
-    for detection; SpecError for a name or value that does not fit."""
-    from core import PipelineConfig
-
-    presets = {"default": PipelineConfig(), "paper": PipelineConfig.paper()}
-    preset = params.get("detect.preset", "default")
-    if preset not in presets:
-        raise SpecError(f"detect.preset must be one of {', '.join(presets)}, got {preset!r}")
-    pipeline, trial = presets[preset], None
-    detect = {"scene": "channel", "flow": None, "frames": 61, "preset": preset}
-    if kind == "suction":
-        from app.lab.suction_bench import BENCH_CONFIG
-
-        trial = dataclasses.replace(BENCH_CONFIG, seed=seed)
-    for name, value in params.items():
-        head, _, rest = name.partition(".")
-        if head == "pipeline" and rest:
-            pipeline = _replace(pipeline, rest.split("."), value, name)
-        elif head == "trial" and rest and kind == "suction":
-            trial = _replace(trial, rest.split("."), value, name)
-        elif head == "detect" and rest in DETECT_FIELDS and kind == "detect":
-            detect[rest] = value
-        else:
-            allowed = "trial.*, pipeline.*" if kind == "suction" else \
-                "pipeline.*, " + ", ".join(f"detect.{f}" for f in DETECT_FIELDS)
-            raise SpecError(f"{name!r} is not a {kind} parameter; name {allowed}")
-    if kind == "suction":
-        if "trial.pipeline" in params or "trial.seed" in params:
-            raise SpecError("set the pipeline as pipeline.* and the seeds as seeds = [...], "
-                            "not trial.pipeline or trial.seed")
-        return (dataclasses.replace(trial, pipeline=pipeline),)
-    from app.lab.detect_bench import ALL_SCENES
-    from core.flow import FLOW_BACKENDS
-
-    if detect["scene"] not in ALL_SCENES:
-        raise SpecError(f"detect.scene {detect['scene']!r} is not a scene; choose one of "
-                        f"{', '.join(ALL_SCENES)}")
-    if detect["flow"] is not None:
-        if detect["flow"] not in FLOW_BACKENDS:
-            raise SpecError(f"detect.flow {detect['flow']!r}: choose one of "
-                            f"{', '.join(FLOW_BACKENDS)}")
-        pipeline = pipeline.with_flow(detect["flow"])
-    if not isinstance(detect["frames"], int) or detect["frames"] < 2:
-        raise SpecError(f"detect.frames must be an integer >= 2, got {detect['frames']!r}")
-    return detect["scene"], detect["frames"], pipeline
