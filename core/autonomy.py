@@ -468,7 +468,6 @@ class AutonomyLoop:
             # the scope was then to the estimate in use, which now holds this move too.)
             self.reference = self.reference.moved(self.camera, invert(T_old_new))
         self._reference_frame = None  # seen from where the scope no longer is
-        self._descent_mm, self._passed = None, None  # learnt per pixel of the old view
         moved_mm, turned_deg = correction(before, self.T_base_camera)
         self._emit("scope_moved", now, source=source, moved_mm=round(moved_mm, 2),
                    turned_deg=round(turned_deg, 2))
