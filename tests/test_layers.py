@@ -71,3 +71,95 @@ def test_importing_core_loads_no_outer_layer():
 def test_sim_does_not_import_app():
     for path in (ROOT / "sim").rglob("*.py"):
         assert "app" not in imported_modules(path), path
+
+
+def _module_graph(root: Path = ROOT, packages=("core", "sim", "app")) -> dict[str, set[str]]:
+    """Each project module (dotted) -> the project modules it imports, anywhere in it (a
+    function's lazy import is still a dependency), a package's own submodules excluded."""
+    files = {}
+    for package in packages:
+        for path in (root / package).rglob("*.py"):
+            parts = list(path.relative_to(root).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            files[".".join(parts)] = path
+
+    def resolve(name: str) -> str | None:
+        while name and name not in files:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {m: set() for m in files}
+    for module, path in files.items():
+        package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    parts = package.split(".")[:len(package.split(".")) - node.level + 1]
+                    base = ".".join(parts + ([base] if base else []))
+                targets = [base] + [f"{base}.{a.name}" for a in node.names]
+            else:
+                continue
+            for target in targets:
+                found = resolve(target)
+                if found and found != module and not module.startswith(found + "."):
+                    graph[module].add(found)
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return cycles
+
+
+def test_no_module_imports_itself_through_others():
+    """No import circle anywhere in core, sim and app (lazy imports count: a circle kept
+    alive by an import inside a function is still a circle)."""
+    cycles = import_cycles(_module_graph())
+    assert not cycles, cycles
+
+
+def test_the_cycle_finder_finds_a_circle_kept_by_a_lazy_import(tmp_path):
+    package = tmp_path / "pkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "a.py").write_text("from pkg.b import f\n")
+    (package / "b.py").write_text("def f():\n    from pkg import a\n    return a\n")
+    (package / "c.py").write_text("from . import a\n")
+    graph = _module_graph(tmp_path, ("pkg",))
+    assert graph["pkg.c"] == {"pkg.a"}  # a relative import, resolved
+    assert import_cycles(graph) == [["pkg.a", "pkg.b"]]
+    assert import_cycles({"a.x": {"a.y"}, "a.y": set()}) == []
