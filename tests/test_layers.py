@@ -163,3 +163,12 @@ def test_the_cycle_finder_finds_a_circle_kept_by_a_lazy_import(tmp_path):
     assert graph["pkg.c"] == {"pkg.a"}  # a relative import, resolved
     assert import_cycles(graph) == [["pkg.a", "pkg.b"]]
     assert import_cycles({"a.x": {"a.y"}, "a.y": set()}) == []
+
+
+def test_the_ros_adapters_import_no_web_code():
+    """app.ros holds adapters (CRTK, the devices, the simulator's node): the web app uses
+    them, never the other way."""
+    graph = _module_graph()
+    offenders = {m: sorted(d for d in deps if d.startswith("app.web"))
+                 for m, deps in graph.items() if m.startswith("app.ros")}
+    assert not {m: d for m, d in offenders.items() if d}

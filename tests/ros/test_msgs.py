@@ -1,31 +1,37 @@
-"""crtk_msgs as genpy generates them match the dVRK's own: their md5sums are those of
-../shared/CRTK.md, as are the standard messages ClearField uses."""
+"""crtk_msgs as genpy generates them match the dVRK's own, and so do the standard messages
+ClearField uses: ROS 1 matches a topic's type by these md5sums."""
 
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import pytest
 
 from tests.ros.conftest import _ros_or_skip
+from tests.samples import SHARED, missing
 
-CRTK_MD = Path(__file__).resolve().parents[2].parent / "shared" / "CRTK.md"
+# The dVRK's md5sums: crtk_msgs' from the message definitions of
+# collaborative-robotics/crtk_msgs (msg/StringStamped.msg, msg/OperatingState.msg) as genpy
+# sums them, the standard ones from ROS Noetic's geometry_msgs and sensor_msgs; the same
+# figures are listed in ../shared/CRTK.md, which the last test reads when it is there.
+DVRK_SUMS = {
+    "crtk_msgs/StringStamped": "5e3e46086181199270f1ac3a28a5977f",
+    "crtk_msgs/OperatingState": "b1bd4021639d9d9c5fbfff78d6ff3158",
+    "geometry_msgs/PoseStamped": "d3812c3cbc69362b77dc0b19b345f8f5",
+    "sensor_msgs/JointState": "3066dcd76a6cfaef579bd0f34173e9fd",
+}
+CRTK_MD = SHARED / "CRTK.md"
 
 
-def documented_sums() -> dict[str, str]:
+def test_the_sums_are_those_the_shared_contract_lists():
+    if not CRTK_MD.exists():
+        missing(f"{CRTK_MD} is not beside this checkout")
     text = CRTK_MD.read_text()
-    return dict(re.findall(r"`(\w+_msgs/\w+)`[^`]*?md5sum `([0-9a-f]{32})`", text))
+    documented = dict(re.findall(r"`(\w+_msgs/\w+)`[^`]*?md5sum `([0-9a-f]{32})`", text))
+    assert {k: documented.get(k) for k in DVRK_SUMS} == DVRK_SUMS
 
 
-def test_the_contract_lists_the_sums():
-    sums = documented_sums()
-    assert {"crtk_msgs/StringStamped", "crtk_msgs/OperatingState",
-            "geometry_msgs/PoseStamped", "sensor_msgs/JointState"} <= set(sums)
-
-
-@pytest.mark.parametrize("name", ["crtk_msgs/StringStamped", "crtk_msgs/OperatingState",
-                                  "geometry_msgs/PoseStamped", "sensor_msgs/JointState"])
+@pytest.mark.parametrize("name", sorted(DVRK_SUMS))
 def test_md5sums_match_the_dvrk(name, tmp_path):
     _ros_or_skip()
     package, message = name.split("/")
@@ -44,4 +50,4 @@ def test_md5sums_match_the_dvrk(name, tmp_path):
     else:
         import importlib
         kind = getattr(importlib.import_module(f"{package}.msg"), message)
-    assert kind._md5sum == documented_sums()[name]
+    assert kind._md5sum == DVRK_SUMS[name]
