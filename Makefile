@@ -4,7 +4,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO   := demo-out
 
-.PHONY: demo demo-detect test bench lint docs clean ros
+.PHONY: demo demo-detect test check bench lint docs clean ros
 
 # ROS 1 from Debian (for `clearfield sim ros`, `robot check`, the tests in tests/ros/).
 ROS_PACKAGES := ros-core python3-rospy python3-genpy python3-genmsg python3-std-msgs python3-geometry-msgs python3-sensor-msgs ros-std-msgs ros-geometry-msgs ros-sensor-msgs
@@ -29,6 +29,11 @@ demo-detect: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The quick lane: lint, then the tests not marked slow, in parallel (about a minute here).
+check: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -q -m "not slow" -n 2 -p no:cacheprovider
 
 bench: $(STAMP)
 	$(PY) -m bench
