@@ -64,7 +64,8 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
     hub = supervisor.hub if supervisor is not None else FrameHub()
     if supervisor is None:
         supervisor = Supervisor(Store(settings.db_path), hub, settings.expiry_s,
-                                settings.cooldown_s, spec=settings.spec)
+                                settings.cooldown_s, spec=settings.spec,
+                                allow_auto_approve=settings.allow_auto_approve)
 
     credentials = Credentials(settings.token, settings.db_path)
     heartbeats = Heartbeats(valid=credentials.valid)

@@ -132,7 +132,8 @@ def _engine_main(settings: Settings, commands, out, aborts) -> None:  # pragma: 
     view, viser_server = make_view(settings)
     outbox = Outbox(out)
     supervisor = Supervisor(store, outbox, settings.expiry_s,
-                            settings.cooldown_s, view=view, spec=settings.spec)
+                            settings.cooldown_s, view=view, spec=settings.spec,
+                            allow_auto_approve=settings.allow_auto_approve)
 
     def on_state(version: int) -> None:  # called under the supervisor's lock
         _, text = supervisor.state_json()

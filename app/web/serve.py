@@ -115,7 +115,8 @@ def build(settings: Settings, engine: bool = True):
         return create_app(settings, EngineClient(settings)), None
     view, viser_server = make_view(settings)
     supervisor = Supervisor(Store(settings.db_path), FrameHub(), settings.expiry_s,
-                            settings.cooldown_s, view=view, spec=settings.spec)
+                            settings.cooldown_s, view=view, spec=settings.spec,
+                            allow_auto_approve=settings.allow_auto_approve)
     port = viser_server.get_port() if viser_server is not None else None
     return create_app(settings, supervisor, viser_port=port), viser_server
 

@@ -95,12 +95,16 @@ class Supervisor:
         expiry_s, cooldown_s: the workflow's proposal expiry and post-veto cool-down.
         view: optional 3D view with `reset(trial)` and `update(trial)` (the viser scene).
         view_period_s: how often the 3D view is updated.
+        allow_auto_approve: whether a trial may approve its own proposals (the simulated
+            arm only, and only where the server was started so).
     """
 
     def __init__(self, store: Store, hub: FrameHub, expiry_s: float = Settings.expiry_s,
                  cooldown_s: float = Settings.cooldown_s, view=None,
-                 view_period_s: float = 1 / 15, spec: SourceSpec | None = None) -> None:
+                 view_period_s: float = 1 / 15, spec: SourceSpec | None = None,
+                 allow_auto_approve: bool = False) -> None:
         self.store, self.hub, self.spec = store, hub, spec or SourceSpec()
+        self.allow_auto_approve = allow_auto_approve
         self.expiry_s, self.cooldown_s = expiry_s, cooldown_s
         self.view, self.view_period_s = view, view_period_s
         self._lock = threading.RLock()
@@ -160,6 +164,10 @@ class Supervisor:
         """Start a trial (a session on the supervised source), replacing the running one."""
         if request.auto_approve and not self.spec.simulated:
             raise TrialRequestError("auto_approve is for the simulated arm only")
+        if request.auto_approve and not self.allow_auto_approve:
+            # The policy is the supervisor's, whoever asks (the HTTP route says so first).
+            raise TrialRequestError("auto_approve is off on this server (clearfield serve "
+                                    "--allow-auto-approve; simulated arm only)")
         trial_id = uuid.uuid4().hex[:10]
         # Builds the world (about a second). Nothing is approved until the surgeon's hook
         # is in place below.

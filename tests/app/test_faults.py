@@ -110,7 +110,8 @@ def test_the_loop_survives_a_store_that_fails_as_an_execution_ends(tmp_path):
     from app.web.supervisor import Supervisor
 
     path = str(tmp_path / "records.db")
-    supervisor = Supervisor(Store(path), FrameHub(), expiry_s=60.0, cooldown_s=0.2)
+    supervisor = Supervisor(Store(path), FrameHub(), expiry_s=60.0, cooldown_s=0.2,
+                            allow_auto_approve=True)
     supervisor.start()
     try:
         first = supervisor.start_trial(TrialRequest(mode="closed-loop", auto_approve=True,

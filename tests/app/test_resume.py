@@ -24,7 +24,8 @@ class InProcessServer(ServerThread):
 
     def __init__(self, settings) -> None:
         self.supervisor = Supervisor(Store(settings.db_path), FrameHub(), settings.expiry_s,
-                                     settings.cooldown_s)
+                                     settings.cooldown_s,
+                                     allow_auto_approve=settings.allow_auto_approve)
         super().__init__(create_app(settings, self.supervisor))
 
 

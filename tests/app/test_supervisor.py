@@ -57,3 +57,21 @@ def test_a_failing_view_does_not_stop_the_trial(tmp_path, caplog):
         assert caplog.text.count("the 3D view failed") == 1  # said once, not every update
     finally:
         supervisor.stop()
+
+
+def test_auto_approve_is_the_supervisors_policy_not_only_the_routes(tmp_path):
+    """A caller that reaches the supervisor without the HTTP route (the engine's pipe, a
+    script) cannot start a self-approving trial on a server not started for it."""
+    import pytest
+
+    from app.web.session import TrialRequestError
+
+    supervisor = Supervisor(Store(tmp_path / "r.db"), FrameHub())
+    with pytest.raises(TrialRequestError, match="--allow-auto-approve"):
+        supervisor.start_trial(TrialRequest(auto_approve=True, realtime=False))
+    assert supervisor.store.trials() == []
+    allowed = Supervisor(Store(tmp_path / "s.db"), FrameHub(), allow_auto_approve=True)
+    try:
+        assert allowed.start_trial(TrialRequest(auto_approve=True, realtime=False))
+    finally:
+        allowed.stop()
