@@ -19,7 +19,7 @@ import numpy as np
 from core.arm import Arm, OperatingState
 from core.kinematics import IKError, ik_tip
 
-__all__ = ["ControlParams", "TrajectoryController", "expand_goals", "step_towards"]
+__all__ = ["TICK_S", "ControlParams", "TrajectoryController", "expand_goals", "step_towards"]
 
 _BOX_TOL_M = 1e-6  # rounding slack on the workspace box's faces
 
@@ -122,6 +122,11 @@ def expand_goals(waypoints_base: np.ndarray, params: ControlParams = ControlPara
         return w.copy()
     down = w + params.probe_depth_m * np.asarray(params.gravity_base)
     return np.stack([w, down, w], axis=1).reshape(-1, 3)
+
+
+# One control period at the paper's 100 Hz (Sec. IV-D): every clock that steps the loop,
+# simulated or on the wall, ticks by this.
+TICK_S = 1.0 / ControlParams.rate_hz
 
 
 class TrajectoryController:

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Literal, get_args
 import numpy as np
 
 from core.arm import Arm, ArmState
+from core.control import TICK_S
 from core.geometry import apply, invert, perturb
 from core.ports import (
     Calibration,
@@ -37,7 +38,6 @@ __all__ = ["DEPTH_SOURCES", "DepthName", "ExactDepth", "SimArm", "SimCamera", "S
 
 DepthName = Literal["stereo", "exact"]
 DEPTH_SOURCES: tuple[str, ...] = get_args(DepthName)
-TICK_S = 0.01  # the controller's period, Sec. IV-D: 100 Hz
 SHAFT_RADIUS_MM = 2.5  # the suction tool's shaft (5 mm)
 
 

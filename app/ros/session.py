@@ -21,11 +21,11 @@ import numpy as np
 
 from core import PipelineConfig
 from core.autonomy import AutonomyLoop, LoopConfig, Phase, wait
+from core.control import TICK_S
 from core.ports import Calibration, StereoDepth, WallClock
 
 __all__ = ["ArmLost", "RosSession", "SourceUntrusted"]
 
-TICK_S = 0.01
 FIRST_FRAME_TIMEOUT_S = 10.0
 CAMERA_INFO_WAIT_S = 2.0  # after the first frame, for camera_info of each eye
 ARM_LOST_S = 0.5  # no measured_cp for this long, at any phase: the arm is gone

@@ -32,11 +32,11 @@ import traceback
 
 import numpy as np
 
+from core.control import TICK_S
 from core.kinematics import IKError
 
 __all__ = ["SimRosNode", "add_parser"]
 
-TICK_S = 0.01
 STATE_PERIOD_S = 0.1
 TRUTH_PERIOD_S = 0.1
 

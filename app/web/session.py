@@ -17,6 +17,7 @@ import numpy as np
 from app.io.video import InputError, VideoSource
 from core import PipelineConfig
 from core.autonomy import MODES, AutonomyLoop, LoopConfig, Mode, Phase, wait
+from core.control import TICK_S
 from core.ports import Calibration, Clock, SteppingClock, StereoDepth, WallClock
 from sim.scenes import get_scene
 from sim.trial import Trial, TrialConfig
@@ -24,7 +25,6 @@ from sim.trial import Trial, TrialConfig
 __all__ = ["ARMS", "MODES", "TRIAL_SCENES", "SimSession", "SourceSpec", "TrialRequest",
            "TrialRequestError", "VideoSession", "make_session"]
 
-TICK_S = 0.01  # one control period
 TRIAL_SCENES = ("cavity",)  # the scenes built for suction trials (the paper's cavity)
 ArmName = Literal["sim", "ros", "none"]
 ARMS: tuple[str, ...] = get_args(ArmName)
