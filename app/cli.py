@@ -17,13 +17,13 @@ from app.lab.evaluation import METHODS, score_stream
 from app.ros.ral import RosUnavailable
 from core import FrameResult, Pipeline, PipelineConfig
 from core.flow import FLOW_BACKENDS
-from core.pipeline import OBSERVATIONS
+from core.pipeline import OBSERVATIONS, PRESETS
 
 __all__ = ["main"]
 
 
 def _config(args: argparse.Namespace) -> PipelineConfig:
-    base = PipelineConfig.paper() if args.preset == "paper" else PipelineConfig()
+    base = PipelineConfig.preset(args.preset)
     return base if args.flow is None else base.with_flow(args.flow)
 
 
@@ -177,7 +177,7 @@ def cmd_bench_detect(args: argparse.Namespace) -> int:
     flows = list(FLOW_BACKENDS) if args.flow == "all" else [args.flow]
     if args.frames < 2:
         raise InputError(f"--frames must be at least 2, got {args.frames}")
-    config = PipelineConfig.paper() if args.preset == "paper" else PipelineConfig()
+    config = PipelineConfig.preset(args.preset)
     observations = OBSERVATIONS if args.observation == "both" else \
         (config.observation,) if args.observation == "preset" else (args.observation,)
     if args.scenes == "real":
@@ -300,7 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("input", type=Path, help="a video file, or a folder of images in name order")
         p.add_argument("--flow", choices=FLOW_BACKENDS, help="optical-flow backend "
                        "(default: the default config's)")
-        p.add_argument("--preset", choices=("default", "paper"), default="default",
+        p.add_argument("--preset", choices=PRESETS, default="default",
                        help="parameter set: ClearField's measured defaults or the paper's "
                        "Sec. IV-A values")
 
@@ -359,7 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
         "detect", help="IoU of pipeline and threshold-only detection on the six simulated "
         "scenes (the paper's Fig. 5) and the motion scenes (moving scope, instruments, haze)")
     bench_detect.add_argument("--flow", choices=("all", *FLOW_BACKENDS), default="all")
-    bench_detect.add_argument("--preset", choices=("default", "paper"), default="default")
+    bench_detect.add_argument("--preset", choices=PRESETS, default="default")
     bench_detect.add_argument("--frames", type=int, default=61,
                               help="frames a scene (the paper's 61 by default)")
     bench_detect.add_argument("--observation", choices=("preset", "both", *OBSERVATIONS),

@@ -63,6 +63,9 @@ def _default_hmm() -> HMMParams:
     return HMMParams(gamma_o=0.2)
 
 
+PRESETS: tuple[str, ...] = ("default", "paper")  # PipelineConfig.preset
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """Everything Algorithm 1 needs.
@@ -150,6 +153,13 @@ class PipelineConfig:
                    motion=MotionParams(enabled=False),
                    instruments=InstrumentParams(enabled=False), region=RegionParams(),
                    age=AgeParams(), planner=PlannerParams())
+
+    @classmethod
+    def preset(cls, name: str) -> PipelineConfig:
+        """A configuration by its name: "default" (ClearField's) or "paper" (Sec. IV-A)."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+        return cls.paper() if name == "paper" else cls()
 
 
 @dataclass(frozen=True)

@@ -161,10 +161,10 @@ def _on_workers(config: PipelineConfig, flows, scenes, frames, observations, wor
                 on_step) -> dict:
     """{(scene, flow, observation): {method: {frame: IoU}}} from tasks on Ray
     (app.lab.executor)."""
+    from core.pipeline import PRESETS
 
-    presets = {"default": PipelineConfig(), "paper": PipelineConfig.paper()}
-    preset = next((name for name, c in presets.items()
-                   if dataclasses.replace(c, observation=config.observation) == config), None)
+    preset = next((name for name in PRESETS if dataclasses.replace(
+        PipelineConfig.preset(name), observation=config.observation) == config), None)
     if preset is None:
         raise ValueError("the detection benchmark on workers runs the default or the paper's "
                          "preset; this config is neither")

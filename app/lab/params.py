@@ -23,12 +23,12 @@ def configure(kind: str, params: dict[str, Any], trial: Any = None):
     `trial` (a TrialConfig, for "suction") with `trial.*` applied, and the `detect.*`
     values over their defaults (for "detect")."""
     from core import PipelineConfig
+    from core.pipeline import PRESETS
 
-    presets = {"default": PipelineConfig(), "paper": PipelineConfig.paper()}
     preset = params.get("detect.preset", "default")
-    if preset not in presets:
-        raise SpecError(f"detect.preset must be one of {', '.join(presets)}, got {preset!r}")
-    pipeline = presets[preset]
+    if preset not in PRESETS:
+        raise SpecError(f"detect.preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+    pipeline = PipelineConfig.preset(preset)
     detect = {"scene": "channel", "flow": None, "frames": 61, "preset": preset}
     for name, value in params.items():
         head, _, rest = name.partition(".")

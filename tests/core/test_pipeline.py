@@ -271,3 +271,13 @@ def test_a_view_that_keeps_jumping_forgets_the_state():
             assert np.allclose(jumped.probability, config.hmm.p_initial)
         else:
             assert np.array_equal(jumped.probability, before.probability)
+
+
+def test_a_preset_is_named_once():
+    from core.pipeline import PRESETS
+
+    assert PipelineConfig.preset("default") == PipelineConfig()
+    assert PipelineConfig.preset("paper") == PipelineConfig.paper()
+    assert PRESETS == ("default", "paper")
+    with pytest.raises(ValueError, match="unknown preset"):
+        PipelineConfig.preset("fast")
