@@ -13,7 +13,7 @@ import numpy as np
 from app.io.overlay import draw_overlay
 from app.io.progress import Progress
 from app.io.video import InputError, VideoSource, VideoWriter
-from app.lab.evaluation import METHODS, score_stream
+from app.lab.evaluation import ALL_METHODS, score_stream
 from app.ros.ral import RosUnavailable
 from core import FrameResult, Pipeline, PipelineConfig
 from core.flow import FLOW_BACKENDS
@@ -314,8 +314,10 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline_options(evaluate)
     evaluate.add_argument("--truth", type=Path, required=True,
                           help="npz with masks (K, H, W) bool and frames (K,) int")
-    evaluate.add_argument("--method", choices=METHODS, default="pipeline",
-                          help="the full pipeline, or the paper's baseline |flow| > gamma_o")
+    evaluate.add_argument("--method", choices=ALL_METHODS, default="pipeline",
+                          help="pipeline: the region B_t; threshold: the paper's baseline "
+                          "|flow| > gamma_o, unfiltered; evidence: the per-frame evidence the "
+                          "HMM is fed (learned: q > 0.5)")
     evaluate.add_argument("--json", action="store_true", help="end with one JSON line")
     evaluate.set_defaults(func=cmd_eval)
 

@@ -49,7 +49,7 @@ def test_detect_reads_a_video_file(clip_dir, capsys):
     assert code == 0 and "30 frames" in out
 
 
-@pytest.mark.parametrize("method", ["pipeline", "threshold"])
+@pytest.mark.parametrize("method", ["pipeline", "threshold", "evidence"])
 def test_eval_json_scores_every_annotated_frame(clip_dir, capsys, method):
     code, out, _ = run(["eval", clip_dir / "frames", "--truth", clip_dir / "truth.npz",
                         "--method", method, "--json"], capsys)

@@ -9,7 +9,7 @@ Seed 9 was used neither for choosing the defaults (seed 5) nor by the benchmark 
 import numpy as np
 import pytest
 
-from app.lab.evaluation import score_stream
+from app.lab.evaluation import ALL_METHODS, score_stream
 from core import PipelineConfig
 from sim.clips import CLIP_NAMES, ClipSpec, make_clip
 
@@ -22,7 +22,7 @@ def scores():
         truth = dict(enumerate(clip.masks))
         for preset, config in (("default", PipelineConfig()), ("paper", PipelineConfig.paper()),
                                ("threshold", PipelineConfig(observation="threshold"))):
-            result = score_stream(clip.frames, truth, config)
+            result = score_stream(clip.frames, truth, config, ALL_METHODS)
             out[scene, preset] = {m: float(np.mean(list(v.values()))) for m, v in result.items()}
     return out
 
@@ -33,20 +33,23 @@ def mean(scores, preset, method="pipeline"):
 
 @pytest.mark.slow
 def test_default_reaches_half_iou_and_its_filter_helps_in_every_clip(scores):
-    # Measured: 0.764, its q > 0.5 alone 0.723 (the issue 13 weights: 0.707 and 0.666).
+    # Measured: 0.774, its evidence (q > 0.5) alone 0.723 (the issue 13 weights: 0.707 and
+    # 0.666); the paper's |flow| > gamma_o on the same flow, 0.362.
     assert mean(scores, "default") >= 0.5, scores
-    assert mean(scores, "default") > mean(scores, "default", "threshold") + 0.02, scores
+    assert mean(scores, "default") > mean(scores, "default", "evidence") + 0.02, scores
     # Per clip the filter helps or costs at most a hair: the weights trained with real
     # footage too (issue 19) are sharper frame by frame, and on `branching` q > 0.5 alone
     # scores 0.824 against the filter's 0.822 (the filter gains 0.006-0.08 elsewhere).
     for scene in CLIP_NAMES:
         assert scores[scene, "default"]["pipeline"] > \
-            scores[scene, "default"]["threshold"] - 0.01, scene
+            scores[scene, "default"]["evidence"] - 0.01, scene
 
 
 @pytest.mark.slow
 def test_the_filter_lifts_the_papers_threshold_evidence(scores):
-    # Measured: 0.649 against 0.393 threshold-only.
+    # Measured: 0.651 against its evidence's 0.396 and the raw |flow| > gamma_o's 0.362.
+    assert mean(scores, "threshold") > mean(scores, "threshold", "evidence") + 0.1, scores
+    # ... and so the paper's own baseline, |flow| > gamma_o with nothing after it.
     assert mean(scores, "threshold") > mean(scores, "threshold", "threshold") + 0.1, scores
 
 
