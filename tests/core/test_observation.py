@@ -136,14 +136,19 @@ def test_shipped_weights_load_and_give_a_known_output():
     assert meta["features"] == list(FEATURE_NAMES)
     model = load_model()
     assert model.class_prior == pytest.approx(meta["class_prior"], abs=1e-4)
-    q = blood_probability(features(*fixed_input()), model)
+    feats = features(*fixed_input())
+    q = blood_probability(feats, model)
     assert q.shape == (6, 8) and q.min() >= 0.0 and q.max() <= 1.0
-    np.testing.assert_allclose(q[3, [0, 7]], SHIPPED_Q, atol=1e-5)
-
-
-# Still grey tissue and a moving red patch, through the shipped weights (retraining them
-# changes these figures: regenerate with blood_probability(features(*fixed_input()), ...)).
-SHIPPED_Q = [5.5745e-04, 0.996029]
+    # The perceptron written out plainly (standardise, tanh layer, logistic), in float64:
+    # the folded, blocked float32 product gives the same.
+    x = (feats.astype(np.float64) - model.mean) / model.std
+    logit = np.tanh(x @ model.w1 + model.b1) @ model.w2 + model.b2
+    np.testing.assert_allclose(q, 1.0 / (1.0 + np.exp(-logit)), atol=1e-5)
+    # What the weights are for: still grey tissue is not flowing blood, a red patch moving
+    # a pixel a frame is; two pixels away from the edge between them (whose neighbourhood
+    # features see both) the evidence is decisive both ways (the HMM's observation
+    # likelihoods need q well away from a half to move it).
+    assert q[:, :2].max() < 0.05 and q[:, 6:].min() > 0.95, q[3]
 
 
 def test_the_still_gate_caps_the_evidence_where_nothing_moves():
