@@ -14,9 +14,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev,sweep]'
 	touch $(STAMP)
 
-# The supervision app on the simulated cavity: open the address it prints (Ctrl-C stops it).
+# The supervision app on the simulated cavity: open the address it prints (Ctrl-C stops it);
+# the bleed begins when your dashboard connects.
 demo: $(STAMP)
-	$(VENV)/bin/clearfield serve --scene cavity --injection top-left
+	$(VENV)/bin/clearfield serve --scene cavity --injection top-left --wait-for-dashboard
 
 # Detection alone on a simulated clip, with the overlay video (the earlier demo).
 demo-detect: $(STAMP)

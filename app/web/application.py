@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -83,7 +84,9 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
             deadman = DeadMan(supervisor, heartbeats, settings.deadman_s)
             deadman.start()
         app.state.deadman = deadman
-        if settings.start_trial:
+        if settings.start_trial and settings.wait_for_dashboard:
+            app.state.pending_trial = settings.trial  # the first surgeon's dashboard starts it
+        elif settings.start_trial:
             supervisor.start_trial(settings.trial)
         yield
         if deadman is not None:
@@ -98,6 +101,8 @@ def create_app(settings: Settings, supervisor: Supervisor | None = None,
     app.state.settings, app.state.supervisor, app.state.hub = settings, supervisor, hub
     app.state.viser_port, app.state.credentials = viser_port, credentials
     app.state.heartbeats, app.state.streams = heartbeats, streams
+    app.state.pending_trial = None
+    app.state.pending_lock = asyncio.Lock()
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.hosts)
     app.add_middleware(Guard, credentials=credentials)  # outermost: before any body is read
 

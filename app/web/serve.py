@@ -68,6 +68,9 @@ def add_parser(commands) -> None:
                    help="no dead-man, even with a real arm (scripted trials)")
     p.add_argument("--no-trial", action="store_true", help="start without a trial "
                    "(POST /api/trials starts one)")
+    p.add_argument("--wait-for-dashboard", action="store_true", help="start the trial when "
+                   "the first surgeon's dashboard connects, not with the server (the bleed "
+                   "begins when somebody is looking)")
     p.set_defaults(func=_cmd)
 
 
@@ -91,6 +94,7 @@ def _cmd(args: argparse.Namespace) -> int:
     settings = Settings(host=args.host, port=args.port, viser_port=viser_port,
                         db_path=args.db, allowed_hosts=hosts, trial=trial, spec=spec,
                         start_trial=not args.no_trial,
+                        wait_for_dashboard=args.wait_for_dashboard,
                         allow_auto_approve=args.allow_auto_approve,
                         show_3d_image=not args.no_3d_image,
                         deadman_s=None if args.no_deadman else

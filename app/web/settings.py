@@ -46,6 +46,9 @@ class Settings:
         spec: what is supervised (app.web.session.SourceSpec): the simulated cavity by
             default, or a video or camera with no arm.
         start_trial: start `trial` when the server starts.
+        wait_for_dashboard: with start_trial, start it only when the first dashboard of a
+            credential that may decide connects (`make demo`: the bleed begins when
+            somebody is looking, not half a minute before).
         allow_auto_approve: whether a trial may ask for auto_approve at all (and then only
             on the simulated arm); off unless the server was started to allow it.
     """
@@ -62,6 +65,7 @@ class Settings:
     trial: TrialRequest = TrialRequest()
     spec: SourceSpec = SourceSpec()
     start_trial: bool = True
+    wait_for_dashboard: bool = False
     allow_auto_approve: bool = False  # `clearfield serve --allow-auto-approve`: sim arm only
     show_3d_image: bool = True  # the endoscope frame on the 3D view (--no-3d-image: off)
     # The dead-man (app.web.deadman): an execution with no dashboard answering for this

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 from app.web.frames import FrameHub
 from app.web.store import Store
 from app.web.supervisor import Supervisor, TrialRequest
@@ -75,3 +77,40 @@ def test_auto_approve_is_the_supervisors_policy_not_only_the_routes(tmp_path):
         assert allowed.start_trial(TrialRequest(auto_approve=True, realtime=False))
     finally:
         allowed.stop()
+
+
+def test_with_wait_for_dashboard_the_trial_starts_when_a_surgeon_looks(tmp_path):
+    """`make demo`: the bleed begins when the first surgeon's dashboard connects; an
+    observer's does not start it, and a second dashboard does not start another."""
+    import dataclasses
+
+    import httpx
+
+    from app.web.settings import Settings
+    from app.web.users import OBSERVER, UserBook
+    from tests.app.conftest import AUTH, TOKEN, LiveServer
+    from tests.app.test_security_round2 import cookie_of
+    from tests.fixtures.dashboard import LiveDashboard
+
+    settings = Settings(token=TOKEN, db_path=str(tmp_path / "c.db"), viser_port=0,
+                        start_trial=True, wait_for_dashboard=True,
+                        trial=dataclasses.replace(TrialRequest(), realtime=False))
+    with UserBook(settings.db_path) as book:
+        olga = book.add("olga", OBSERVER)
+    with LiveServer(settings) as server:
+        api = httpx.Client(base_url=server.url, headers=AUTH, timeout=10)
+        watching = LiveDashboard(server.url, cookie_of(server.url, olga))
+        try:
+            time.sleep(1.0)
+            assert api.get("/api/trials").json() == [], "an observer started the trial"
+            surgeon = LiveDashboard(server.url, cookie_of(server.url, TOKEN))
+            second = LiveDashboard(server.url, cookie_of(server.url, TOKEN))
+            try:
+                wait_for(lambda: api.get("/api/trials").json(), 30, "the trial to start")
+                time.sleep(0.5)
+                assert len(api.get("/api/trials").json()) == 1
+            finally:
+                surgeon.close()
+                second.close()
+        finally:
+            watching.close()

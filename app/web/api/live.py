@@ -45,9 +45,22 @@ async def live(websocket: WebSocket) -> None:
         return
     try:
         await websocket.accept()
+        if grant.may_decide and app.state.pending_trial is not None:
+            await _start_pending(app)
         await _live(websocket, grant)
     finally:
         app.state.streams.close(ticket)
+
+
+async def _start_pending(app) -> None:
+    """The trial the server waits to start (`serve --wait-for-dashboard`), started once,
+    by the first dashboard that may decide (building the world takes about a second)."""
+    from starlette.concurrency import run_in_threadpool
+
+    async with app.state.pending_lock:
+        request, app.state.pending_trial = app.state.pending_trial, None
+        if request is not None:
+            await run_in_threadpool(app.state.supervisor.start_trial, request)
 
 
 async def _live(websocket: WebSocket, grant) -> None:
