@@ -1,10 +1,11 @@
-"""Regenerates docs/dashboard.jpg: the dashboard, with its 3D view, as a proposal waits.
+"""Regenerates docs/dashboard.jpg: the dashboard as a proposal waits.
 
     python -m bench.screenshot [--out docs/dashboard.jpg]
 
 Runs the app as `clearfield serve` does (the paper's mode), opens it in headless chromium
-(WebGL through SwiftShader for the 3D view) and takes the picture while the first proposal
-waits for the surgeon's decision.
+(WebGL through SwiftShader, software: the dashboard then offers the 3D view on a button
+instead of letting it slow the feed) and takes the picture while the first proposal waits
+for the surgeon's decision; prints the feed's rate as the dashboard shows it.
 """
 
 from __future__ import annotations
@@ -52,13 +53,11 @@ def main() -> None:
                 page = browser.new_page(viewport={"width": 1400, "height": 1060}, bypass_csp=True)
                 page.goto(f"{server.url}/#token={token}")
                 page.wait_for_selector("#approve:not([disabled])", timeout=60_000)
-                time.sleep(2.0)  # the 3D view draws the proposed path
-                try:  # viser's notice that WebGL runs in software (true here, not in use)
-                    page.frame_locator("#viser").locator(
-                        ".mantine-Notification-closeButton").first.click(timeout=3000)
-                except Exception:  # noqa: BLE001 - a cosmetic step; the picture still counts
-                    pass
-                time.sleep(1.0)
+                # WebGL runs in software here (SwiftShader): the dashboard keeps the 3D view
+                # out of the feed's way, as it would on a PC without a GPU; a few seconds
+                # for the feed's rate to settle.
+                time.sleep(4.0)
+                print(page.locator("#feed-stats").inner_text())
                 args.out.parent.mkdir(parents=True, exist_ok=True)
                 png = page.screenshot(full_page=True)
                 image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)

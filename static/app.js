@@ -250,6 +250,18 @@ function registrationText(r) {
   return `${source} · ${r.rms_mm.toFixed(1)} mm RMS · ${r.pairs} pairs · ±${r.sigma_mm.toFixed(1)} mm · ${r.age_s.toFixed(1)} s ago`;
 }
 
+// The WebGL renderer's name when it is a software one (SwiftShader, llvmpipe, ...), else "".
+function softwareRenderer() {
+  try {
+    const gl = document.createElement("canvas").getContext("webgl");
+    if (!gl) return "no WebGL";
+    const info = gl.getExtension("WEBGL_debug_renderer_info");
+    const name = info ? gl.getParameter(info.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER);
+    gl.getExtension("WEBGL_lose_context")?.loseContext();
+    return /swiftshader|llvmpipe|softpipe|software|basic render/i.test(name) ? name : "";
+  } catch (error) { return ""; }
+}
+
 async function loadEvents() {
   const after = ui.lastEvent;
   ui.lastEvent = ui.state.last_event;
@@ -356,7 +368,18 @@ async function start() {
   }
   const config = await api("GET", "/api/config");
   if (config.viser_url) {
-    $("viser").src = config.viser_url;  // same origin, behind the session cookie
+    const software = softwareRenderer();
+    const show = () => {
+      $("viser-software").hidden = true; $("viser").hidden = false;
+      $("viser").src = config.viser_url;  // same origin, behind the session cookie
+    };
+    if (software) {
+      // WebGL in software (a PC without a GPU, headless chromium) renders the 3D view on
+      // the CPU the feed's decoding needs: the endoscope comes first.
+      $("viser").hidden = true; $("viser-software").hidden = false;
+      $("viser-renderer").textContent = software;
+      $("viser-show").onclick = show;
+    } else { show(); }
   } else { $("viser").hidden = true; $("viser-missing").hidden = false; }
   for (const name of config.scenes.cavity || []) {
     const option = document.createElement("option"); option.textContent = name;

@@ -235,6 +235,12 @@ def test_the_3d_view_runs_behind_the_token_under_its_policy(tmp_path, browser):
         page.on("console", lambda m: problems.append(m.text)
                 if "Content Security Policy" in m.text else None)
         page.goto(f"{server.url}/#token={TOKEN}")
+        # Headless chromium draws WebGL in software: the dashboard says so and keeps the
+        # 3D view out of the feed's way until it is asked for.
+        page.locator("#viser-show").wait_for(timeout=30_000)
+        assert page.evaluate("document.getElementById('viser').getAttribute('src')") is None
+        assert page.locator("#viser-renderer").inner_text()
+        page.locator("#viser-show").click()
         view = page.frame_locator("#viser")
         view.get_by_text("Connected").first.wait_for(timeout=60_000)
         assert page.evaluate("document.getElementById('viser').getAttribute('src')") == \
