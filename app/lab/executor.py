@@ -40,7 +40,7 @@ def guarded(run: Callable[[Task], dict], task: Task) -> dict:
     tic = time.perf_counter()
     try:
         metrics = run(task)
-    except Exception as error:  # a failed point is a result, not the sweep's end
+    except Exception as error:  # noqa: BLE001 - a failed point is a result, not the sweep's end
         return {"status": "failed", "error": f"{type(error).__name__}: {error}",
                 "seconds": time.perf_counter() - tic}
     return {"status": "ok", "metrics": metrics, "seconds": time.perf_counter() - tic}
@@ -87,7 +87,7 @@ def execute(tasks: Sequence[Task], on_result: Callable[[Task, dict], None],
                 task = running.pop(ref)
                 try:
                     outcome = ray.get(ref)
-                except Exception as error:  # the worker itself died
+                except Exception as error:  # noqa: BLE001 - the worker itself died
                     outcome = {"status": "failed", "error": f"{type(error).__name__}: {error}"}
                 on_result(task, outcome)
                 done += 1

@@ -225,7 +225,7 @@ class SimRosNode:
                     offset, self._scope_pending = self._scope_pending, None
                     self.field.endoscope.move(offset)
                 self._publish_images(*exposure)
-            except Exception:  # a camera that died takes the simulator down, said
+            except Exception:  # noqa: BLE001 - a camera that died takes the simulator down, said
                 traceback.print_exc()
                 self.stop()
                 return

@@ -444,7 +444,7 @@ class Supervisor:
                     continue
                 try:
                     self._tick(live)
-                except Exception as error:  # a failed trial must not take the server down
+                except Exception as error:  # noqa: BLE001 - a failed trial, not a server down
                     self._fail(live, error)
                     continue
                 frame = self._capture_packet(live)
@@ -476,7 +476,7 @@ class Supervisor:
             live.view_s = now
             try:
                 self.view.update(session.trial)
-            except Exception:  # the 3D view is a picture: it never stops a trial
+            except Exception:  # noqa: BLE001 - the 3D view is a picture: it never stops a trial
                 if not live.view_failed:
                     log.error("the 3D view failed:\n%s", traceback.format_exc())
                 live.view_failed = True
