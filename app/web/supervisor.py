@@ -97,14 +97,17 @@ class Supervisor:
         view_period_s: how often the 3D view is updated.
         allow_auto_approve: whether a trial may approve its own proposals (the simulated
             arm only, and only where the server was started so).
+        sessions: makes a trial's session, `(request, spec, veto_cooldown_s) -> session`
+            (app.web.session.make_session; a test's own world in memory).
     """
 
     def __init__(self, store: Store, hub: FrameHub, expiry_s: float = Settings.expiry_s,
                  cooldown_s: float = Settings.cooldown_s, view=None,
                  view_period_s: float = 1 / 15, spec: SourceSpec | None = None,
-                 allow_auto_approve: bool = False) -> None:
+                 allow_auto_approve: bool = False, sessions=make_session) -> None:
         self.store, self.hub, self.spec = store, hub, spec or SourceSpec()
         self.allow_auto_approve = allow_auto_approve
+        self.sessions = sessions
         self.expiry_s, self.cooldown_s = expiry_s, cooldown_s
         self.view, self.view_period_s = view, view_period_s
         self._lock = threading.RLock()
@@ -171,7 +174,7 @@ class Supervisor:
         trial_id = uuid.uuid4().hex[:10]
         # Builds the world (about a second). Nothing is approved until the surgeon's hook
         # is in place below.
-        session = make_session(request, self.spec, self.cooldown_s)
+        session = self.sessions(request, self.spec, self.cooldown_s)
         control = session.loop.control_params  # the step law the proposals' durations follow
         workflow = Workflow(trial_id, self.expiry_s, self.cooldown_s,
                             single_execution=request.mode == "paper",
@@ -275,7 +278,8 @@ class Supervisor:
             return {"resumed": True, "fault": fault}
 
     def abort(self, actor: str) -> dict:
-        """Hold the arm now if it is executing; otherwise nothing happens (and says so).
+        """Hold the arm now if it moves: executing an approved trajectory, or going to rest
+        at its end point after one; otherwise nothing happens (and says so).
 
         The arm holds first; the record follows through the recorder, so neither a locked
         store nor a slow one delays the hold.
@@ -283,13 +287,14 @@ class Supervisor:
         asked = time.perf_counter()
         with self._lock:
             live = self._live
-            if live is None or live.workflow.phase is not Phase.EXECUTING:
+            if live is None or not (live.workflow.phase is Phase.EXECUTING
+                                    or live.session.loop.resting):
                 return {"aborted": False, "detail": "nothing is executing"}
             waited_ms = 1000.0 * (time.perf_counter() - asked)
             live.session.loop.abort(f"aborted by {actor}")  # the arm holds: first
             held_ms = 1000.0 * (time.perf_counter() - asked)
             now = live.session.time_s
-            record = live.workflow.current
+            record = live.workflow.current  # None while resting: no proposal runs then
             live.workflow.abort(now, actor)
             self._write(live, [Event("abort", now, record.id if record else None, actor,
                                      {"lock_wait_ms": waited_ms, "hold_latency_ms": held_ms})],
