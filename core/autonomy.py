@@ -352,6 +352,12 @@ class AutonomyLoop:
 
     # -- reading the world ----------------------------------------------------------------
     @property
+    def moving(self) -> bool:
+        """The arm is being driven: an approved execution, or the move to rest after one."""
+        return self.phase is Phase.EXECUTING or (
+            self.resting and self.controller is not None and self.controller.running)
+
+    @property
     def advisory(self) -> bool:
         """True when nothing can be executed: no arm, no registration or no depth."""
         return not self._registered or self.depth is None

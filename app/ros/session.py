@@ -222,7 +222,7 @@ class RosSession:
             return {"state": "UNKNOWN", "is_homed": False, "is_busy": False, "holding": True,
                     "tip_world_mm": [], "joints": [], "error": str(error)}
         return {"state": state.state.value, "is_homed": state.is_homed,
-                "is_busy": state.is_busy, "holding": self.loop.phase is not Phase.EXECUTING,
+                "is_busy": state.is_busy, "holding": not self.loop.moving,
                 "tip_world_mm": np.round(1000.0 * tip[:3, 3], 2).tolist(),
                 "joints": np.round(joints, 5).tolist()}
 

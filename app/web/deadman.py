@@ -151,7 +151,10 @@ class DeadMan:
         while not self._stop.wait(self.period_s):
             age = self.heartbeats.age_s()
             try:
-                executing = self.supervisor.state().get("phase") == "EXECUTING"
+                state = self.supervisor.state()
+                # An execution, or the tool's move to rest after one (the arm not holding).
+                executing = state.get("phase") == "EXECUTING" or \
+                    (state.get("arm") or {}).get("holding") is False
                 unreadable = False
             except Exception as error:  # noqa: BLE001 - then it may be executing
                 # A state that cannot be read may hide an execution: with nobody answering,

@@ -234,7 +234,7 @@ class SimSession:
         trial = self.trial
         state = trial.psm.operating_state()
         return {"state": state.state.name, "is_homed": state.is_homed, "is_busy": state.is_busy,
-                "holding": trial.phase is not Phase.EXECUTING,
+                "holding": not self.loop.moving,
                 "tip_world_mm": np.round(trial.tip_world_mm(), 2).tolist(),
                 "joints": np.round(trial.psm.measured_js(), 5).tolist()}
 

@@ -14,8 +14,9 @@ class Supervisor:
     """An execution running; `state_fails` and `abort_fails` make those calls raise (the
     latter that many times)."""
 
-    def __init__(self, state_fails: bool = False, abort_fails: int = 0) -> None:
-        self.state_fails, self.abort_fails = state_fails, abort_fails
+    def __init__(self, state_fails: bool = False, abort_fails: int = 0,
+                 resting: bool = False) -> None:
+        self.state_fails, self.abort_fails, self.resting = state_fails, abort_fails, resting
         self.aborts: list[str] = []
         self.executing = True
         self.aborted = threading.Event()
@@ -23,6 +24,8 @@ class Supervisor:
     def state(self) -> dict:
         if self.state_fails:
             raise ConnectionError("the engine does not answer")
+        if self.resting:  # the tool moving to rest after an execution: no proposal runs
+            return {"phase": "DETECTING", "arm": {"holding": not self.executing}}
         return {"phase": "EXECUTING" if self.executing else "DETECTING"}
 
     def abort(self, actor: str) -> dict:
@@ -79,3 +82,13 @@ def test_a_dashboard_that_answers_keeps_it_from_aborting():
         assert supervisor.aborted.wait(2.0)  # silent now: held
     finally:
         deadman.stop()
+
+
+def test_the_tools_move_to_rest_is_held_too_with_nobody_answering():
+    supervisor = Supervisor(resting=True)
+    deadman = watch(supervisor)
+    try:
+        assert supervisor.aborted.wait(2.0), "the dead-man let the rest move run unwatched"
+    finally:
+        deadman.stop()
+    assert supervisor.aborts == [ACTOR]

@@ -81,7 +81,7 @@ class MemorySession:
 
     def arm(self) -> dict:
         return {"state": self.fake_arm.state.value, "is_homed": True, "is_busy": False,
-                "holding": self.loop.phase is not Phase.EXECUTING,
+                "holding": not self.loop.moving,
                 "tip_world_mm": (1000 * self.fake_arm.position_m).round(2).tolist(),
                 "joints": []}
 
