@@ -19,7 +19,29 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["FrameHub", "FramePacket", "encode_packet", "split_packet"]
+__all__ = ["HEADER_FIELDS", "FrameHub", "FramePacket", "encode_packet", "split_packet"]
+
+# The wire form: a 4-byte big-endian length n, n bytes of JSON (the header), the JPEG
+# (header["jpeg_bytes"] long), then the layers' PNG (possibly empty). The header's fields,
+# each with its JSON type and whether every packet has it; the dashboard's reader
+# (static/app.js, showFrame and draw) reads only these (tests/app/test_frames_wire.py).
+HEADER_FIELDS: dict[str, tuple[tuple[type, ...], bool, str]] = {
+    "seq": ((int,), True, "the packet's number, increasing"),
+    "time_s": ((int, float), True, "the session clock at capture, s"),
+    "sent_at": ((int, float), True, "wall-clock time of encoding (Unix s): the lag shown"),
+    "width": ((int,), True, "the frame's width, input pixels"),
+    "height": ((int,), True, "the frame's height, input pixels"),
+    "jpeg_bytes": ((int,), True, "the JPEG's length after the header"),
+    "layer_width": ((int,), False, "the layers' PNG width (the working resolution)"),
+    "layer_height": ((int,), False, "the layers' PNG height"),
+    "age_max": ((int, float), False, "the age the PNG's blue 255 stands for"),
+    "start": ((list, type(None)), False, "the start point s_t, (row, col) input pixels"),
+    "end": ((list, type(None)), False, "the end point e_t, (row, col) input pixels"),
+    "trajectory": ((list,), False, "the detector's path, [(row, col), ...] input pixels"),
+    "trial_id": ((str,), False, "the trial the frame belongs to"),
+    "phase": ((str,), False, "the workflow's phase"),
+    "proposal": ((dict,), False, "the open or executing proposal: id, status, path_px"),
+}
 
 
 @dataclass(frozen=True)
