@@ -50,9 +50,8 @@ from core.residual import residual_blood
 from core.tooltrack import ToolTrackParams, locate_tool
 
 __all__ = ["MODES", "REGISTRATIONS", "RESUMABLE", "AutonomyLoop", "Decision", "ExecutionHook",
-           "FaultCause", "LoopConfig",
-           "LoopEvent", "LoopMetrics", "Mode", "Phase", "Proposal", "Registration", "auto_approve",
-           "wait"]
+           "FaultCause", "LoopConfig", "LoopEvent", "LoopEventKind", "LoopMetrics", "Mode",
+           "Phase", "Proposal", "Registration", "auto_approve", "wait"]
 
 MAX_EVENTS = 10_000  # the loop's own history of events; a long session drops the oldest
 RECORD_CORRECTION_MM = 0.25  # a registration update moving the working points this much
@@ -134,18 +133,36 @@ def wait(proposal: Proposal) -> Decision:
     return Decision.WAIT
 
 
+class LoopEventKind(enum.StrEnum):
+    """What a LoopEvent records; each value is its kind's name in the records (the app
+    stores them as `loop_<kind>`)."""
+
+    ABORT = "abort"  # the arm held on an abort (an execution's or a rest move's)
+    DECLINED = "declined"  # an approved proposal the loop could not start (the reason says why)
+    EXECUTE = "execute"  # an approved proposal began to execute
+    EXECUTED = "executed"  # a trajectory was followed to its end
+    FAULT = "fault"  # the loop held the arm by itself (the reason and its FaultCause)
+    PAUSED = "paused"  # a late tick paused the servo stream; the execution went on
+    PROPOSAL = "proposal"  # a trajectory was offered for a decision
+    REFERENCE = "reference"  # the closed loop's view before the bleed was taken
+    REGISTRATION = "registration"  # an online solve that moved the estimate in use, or confirmed it
+    REGISTRATION_HOLD = "registration_hold"  # an execution stopped: the estimate moved its goals
+    RESTED = "rested"  # the tool reached its rest at the path's end (or could not go there)
+    RESUME = "resume"  # a surgeon left a hold whose cause had cleared
+    SCOPE_MOVED = "scope_moved"  # the scope moved (told by its arm, or found from the tool)
+    SKIPPED = "skipped"  # a frame's trajectory was not offered (the reason says why)
+    STOP = "stop"  # the loop ended
+    VALVE = "valve"  # the suction valve was commanded (and whether it took)
+
+
 @dataclass(frozen=True)
 class LoopEvent:
     """Something the loop did, for the record: what, when (loop clock) and the details.
 
-    Kinds: reference, proposal, skipped, declined, execute, executed, abort, fault, valve,
-    rested, stop, registration (an online solve: its residual and correction),
-    registration_hold (an execution stopped: the estimate moved its goals by more than the
-    limit), scope_moved (the estimate found the scope elsewhere; the closed loop's reference
-    follows).
+    `kind` is a LoopEventKind (a str: comparing it with "fault" works).
     """
 
-    kind: str
+    kind: LoopEventKind
     time_s: float
     detail: dict = field(default_factory=dict)
 
@@ -405,7 +422,7 @@ class AutonomyLoop:
                 if self.clock.realtime and late and late > c.max_tick_gap_s:
                     # A short gap: the stream paused, the arm stood at its last setpoint;
                     # the same approved execution goes on from where the tip is.
-                    self._emit("paused", now, gap_ms=round(1000 * late, 1),
+                    self._emit(LoopEventKind.PAUSED, now, gap_ms=round(1000 * late, 1),
                                limit_ms=1000 * c.hold_tick_gap_s)
                 self._control(now)
         elif self.resting:
@@ -439,13 +456,13 @@ class AutonomyLoop:
             self.metrics.aborted = True
             self._end_execution(now)
         self._set_valve(False, now)
-        self._emit("abort", now, reason=reason, was_executing=executing)
+        self._emit(LoopEventKind.ABORT, now, reason=reason, was_executing=executing)
         if refused is not None and self.phase is not Phase.DONE:
             # The arm would not hold: nothing more is proposed until a person has looked.
             self.phase = Phase.HOLDING
             self.proposal = None
             self.fault, self.fault_cause = f"{reason}, and {refused}", FaultCause.ARM
-            self._emit("fault", now, reason=self.fault, cause=str(FaultCause.ARM))
+            self._emit(LoopEventKind.FAULT, now, reason=self.fault, cause=str(FaultCause.ARM))
         return executing
 
     def camera_moved(self, T_old_new: np.ndarray, source: str = "ecm") -> None:  # noqa: N803
@@ -475,7 +492,7 @@ class AutonomyLoop:
             self.reference = self.reference.moved(self.camera, invert(T_old_new))
         self._reference_frame = None  # seen from where the scope no longer is
         moved_mm, turned_deg = correction(before, self.T_base_camera)
-        self._emit("scope_moved", now, source=source, moved_mm=round(moved_mm, 2),
+        self._emit(LoopEventKind.SCOPE_MOVED, now, source=source, moved_mm=round(moved_mm, 2),
                    turned_deg=round(turned_deg, 2))
 
     def stop(self, reason: str) -> None:
@@ -486,7 +503,7 @@ class AutonomyLoop:
         self.perception.close()
         if self._tracking_pool is not None:
             self._tracking_pool.shutdown(wait=False, cancel_futures=True)
-        self._emit("stop", now, reason=reason)
+        self._emit(LoopEventKind.STOP, now, reason=reason)
 
     def resume_refusal(self) -> str | None:
         """Why a hold cannot be resumed now, or None when it can: the loop holds on a fault
@@ -531,7 +548,7 @@ class AutonomyLoop:
         self.fault = self.fault_cause = None
         self.phase = Phase.DETECTING
         self._veto_until_s = now + self.config.veto_cooldown_s
-        self._emit("resume", now, by=by, cause=str(cause), fault=fault)
+        self._emit(LoopEventKind.RESUME, now, by=by, cause=str(cause), fault=fault)
         return None
 
     # -- internals: control ---------------------------------------------------------------
@@ -566,7 +583,7 @@ class AutonomyLoop:
             if self.controller.fault is not None:
                 self._fault(self.controller.fault, now, FaultCause.CONTROL)
             else:
-                self._emit("rested", now)
+                self._emit(LoopEventKind.RESTED, now)
 
     def _hold_arm(self) -> str | None:
         """Hold the arm (every controller stops); the arm's refusal, if any."""
@@ -600,7 +617,7 @@ class AutonomyLoop:
         if self._valve_stuck is not None and self._valve_stuck not in self.fault:
             self.fault, self.fault_cause = f"{self.fault}; {self._valve_stuck}", FaultCause.VALVE
         self.metrics.faults += 1
-        self._emit("fault", now, reason=self.fault, cause=str(cause))
+        self._emit(LoopEventKind.FAULT, now, reason=self.fault, cause=str(cause))
 
     def _set_valve(self, is_open: bool, now: float) -> bool:
         """Open or close the valve; False if it would not open. One that will not close
@@ -611,16 +628,16 @@ class AutonomyLoop:
         try:
             self.valve.set_open(is_open)
         except ValveError as error:
-            self._emit("valve", now, open=is_open, ok=False, error=str(error))
+            self._emit(LoopEventKind.VALVE, now, open=is_open, ok=False, error=str(error))
             if is_open:
                 return False
             self._valve_stuck = f"the suction valve did not close: {error}"
             if self.phase is not Phase.DONE:
                 self.phase = Phase.HOLDING
             self.fault, self.fault_cause = self._valve_stuck, FaultCause.VALVE
-            self._emit("fault", now, reason=self.fault, cause=str(FaultCause.VALVE))
+            self._emit(LoopEventKind.FAULT, now, reason=self.fault, cause=str(FaultCause.VALVE))
             return True
-        self._emit("valve", now, open=is_open, ok=True)
+        self._emit(LoopEventKind.VALVE, now, open=is_open, ok=True)
         return True
 
     def _end_execution(self, now: float) -> None:
@@ -633,7 +650,7 @@ class AutonomyLoop:
         last = self.proposal.waypoints_base_m[-1]
         self._passed = self._swept(self.proposal.trajectory_px)
         self._end_execution(now)
-        self._emit("executed", now, path_length_mm=self.metrics.path_length_mm)
+        self._emit(LoopEventKind.EXECUTED, now, path_length_mm=self.metrics.path_length_mm)
         # The end point is the oldest blood, near the source: the tool rests there, just
         # inside the blood, "to continuously remove any newly released blood" (Sec. III-C).
         down = np.asarray(self.control_params.gravity_base)
@@ -646,7 +663,7 @@ class AutonomyLoop:
             self.controller.start(end[None])
             self.resting = True
         except ValueError as error:
-            self._emit("rested", now, skipped=str(error))
+            self._emit(LoopEventKind.RESTED, now, skipped=str(error))
 
     def _decide(self, now: float) -> None:
         proposal = self.proposal
@@ -681,7 +698,7 @@ class AutonomyLoop:
             self.metrics.executions += 1
             if self.metrics.execute_start_s is None:
                 self.metrics.execute_start_s = now
-            self._emit("execute", now, proposal_id=proposal.id)
+            self._emit(LoopEventKind.EXECUTE, now, proposal_id=proposal.id)
         elif decision is Decision.VETO:
             self.proposal = None
             self.phase = Phase.DETECTING
@@ -689,7 +706,7 @@ class AutonomyLoop:
             self._offer_closed_s = now
 
     def _decline(self, reason: str, now: float) -> None:
-        self._emit("declined", now, proposal_id=self.proposal.id, reason=reason)
+        self._emit(LoopEventKind.DECLINED, now, proposal_id=self.proposal.id, reason=reason)
         self.proposal = None
         self.phase = Phase.DETECTING
         self._offer_closed_s = now
@@ -780,7 +797,7 @@ class AutonomyLoop:
         # nothing a surgeon would notice are not (the state shows them).
         if update.scope_moved or (first and registration.confirmed) or (
                 update.accepted and update.correction_mm >= RECORD_CORRECTION_MM):
-            self._emit("registration", now, **update.as_dict())
+            self._emit(LoopEventKind.REGISTRATION, now, **update.as_dict())
         if update.scope_moved and self._moved_from is None:
             # The scope moved: where it was, and the view before the bleed as seen from there,
             # kept until the new pose is found well (its turn too, not only where the tool is).
@@ -813,7 +830,7 @@ class AutonomyLoop:
                 self._moved_found_s = now
                 moved_mm, turned_deg = correction(self._moved_from,
                                                   registration.T_base_camera)
-                self._emit("scope_moved", now, moved_mm=round(moved_mm, 2),
+                self._emit(LoopEventKind.SCOPE_MOVED, now, moved_mm=round(moved_mm, 2),
                            turned_deg=round(turned_deg, 2),
                            rotation_sigma_deg=round(update.rotation_sigma_deg, 2))
             elif now - self._moved_found_s > MOVE_REWARP_S:
@@ -832,7 +849,7 @@ class AutonomyLoop:
                 self.phase = Phase.DETECTING
             self.interrupted = reason
             self.metrics.registration_holds += 1
-            self._emit("registration_hold", now, reason=reason, correction_mm=moved_mm,
+            self._emit(LoopEventKind.REGISTRATION_HOLD, now, reason=reason, correction_mm=moved_mm,
                        correction_deg=turned_deg)
         elif self.phase is Phase.PROPOSED:
             self._decline(reason, now)
@@ -866,7 +883,7 @@ class AutonomyLoop:
         self._reference_frame = frame if depth is not None else None
         self._reference_tip_base = None if self.arm is None else self.tip_base_m()
         valid = None if depth is None else float(np.isfinite(depth).mean())
-        self._emit("reference", now, frame_index=frame.index, depth_valid=valid)
+        self._emit(LoopEventKind.REFERENCE, now, frame_index=frame.index, depth_valid=valid)
 
     def _depth(self, frame: Frame, hidden: np.ndarray | None, now: float) -> np.ndarray | None:
         """The frame's depth, mm, with the tool's pixels filled from the tissue around them."""
@@ -948,7 +965,8 @@ class AutonomyLoop:
         if self.metrics.ready_s is None:
             self.metrics.ready_s = now
         self.phase = Phase.PROPOSED
-        self._emit("proposal", now, proposal_id=self.proposal.id, waypoints=len(waypoints))
+        self._emit(LoopEventKind.PROPOSAL, now, proposal_id=self.proposal.id,
+                   waypoints=len(waypoints))
 
     def _lift(self, trajectory_px: np.ndarray, frame: Frame, ignore: np.ndarray | None,
               now: float) -> np.ndarray | None:
@@ -987,9 +1005,9 @@ class AutonomyLoop:
         """A ready trajectory that could not be proposed; recorded when the reason changes."""
         if reason != self._last_skip:
             self._last_skip = reason
-            self._emit("skipped", now, reason=reason)
+            self._emit(LoopEventKind.SKIPPED, now, reason=reason)
 
-    def _emit(self, kind: str, now: float, **detail) -> None:
+    def _emit(self, kind: LoopEventKind, now: float, **detail) -> None:
         event = LoopEvent(kind, now, detail)
         self.events.append(event)
         if self.on_event is not None:

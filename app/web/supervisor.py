@@ -43,7 +43,7 @@ from app.web.workflow import (
     Workflow,
     WorkflowError,
 )
-from core.autonomy import Decision, LoopEvent, Proposal
+from core.autonomy import Decision, LoopEvent, LoopEventKind, Proposal
 
 __all__ = ["TRIAL_SCENES", "Supervisor", "TrialRequest", "TrialRequestError"]
 
@@ -54,8 +54,10 @@ MAX_BEHIND_S = 0.25  # real time: a loop this far behind the wall clock lets the
 # The loop's own events that go into the records (after the loop has acted on them).
 READ_WAIT_S = 0.5  # a read waits this long at most for the records queued before it
 STORE_TIMEOUT_S = 5.0  # how long a decision that must be recorded first waits for the store
-RECORDED_LOOP_EVENTS = ("fault", "declined", "skipped", "valve", "reference", "stop", "paused",
-                        "resume", "registration", "registration_hold", "scope_moved")
+_K = LoopEventKind
+RECORDED_LOOP_EVENTS = (_K.FAULT, _K.DECLINED, _K.SKIPPED, _K.VALVE, _K.REFERENCE, _K.STOP,
+                        _K.PAUSED, _K.RESUME, _K.REGISTRATION, _K.REGISTRATION_HOLD,
+                        _K.SCOPE_MOVED)
 
 PHASE_TEXT = {
     Phase.DETECTING: "Watching for flowing blood",
