@@ -47,7 +47,9 @@ class TrialConfig:
     scene: str = "cavity"
     injection: str = "top-left"
     seed: int = 0
-    mode: Mode = "paper"  # "paper": execute one trajectory; "closed-loop": keep going
+    # The loop's own settings, passed to core.autonomy.LoopConfig (its defaults are the
+    # loop's; a trial names them so that a sweep can vary them as trial.*).
+    mode: Mode = LoopConfig.mode  # "paper": execute one trajectory; "closed-loop": keep going
     injected_ml: float = 50.0  # "roughly 50 mL of liquid is injected"
     injection_rate_ml_s: float = 2.5  # a steady bleed over 20 s (the paper gives no rate)
     width: int = 640
@@ -61,7 +63,7 @@ class TrialConfig:
     calibration_error_mm: float = 0.0
     # "online": T_base_camera estimated from the tool seen in the image (the calibration its
     # prior, the paper's Sec. V-B); "fixed": the calibration as it is.
-    registration: Registration = "online"
+    registration: Registration = LoopConfig.registration
     # The scope moved mid-trial (a lab moves the ECM): by scope_move_mm (dx, dy, dz, world
     # mm) at scope_move_s; the calibration the loop was given does not know.
     scope_move_s: float | None = None
@@ -70,9 +72,9 @@ class TrialConfig:
     # ROS (`serve --ecm-namespace ECM`); False: it must find the move from the tool it sees.
     scope_move_known: bool = False
     probe_depth_mm: float | None = None  # None: the paper's 5 mm (paper), none (closed loop)
-    clearance_mm: float = 1.0  # closed loop: goals this far above the tissue seen before
-    tool_margin_px: float = 8.0  # widening of the projected tool mask
-    rest_depth_mm: float = 2.0  # after a trajectory the tip rests this deep at its end
+    clearance_mm: float = LoopConfig.clearance_mm  # closed loop: goals over the tissue seen
+    tool_margin_px: float = LoopConfig.tool_margin_px  # widening of the projected tool mask
+    rest_depth_mm: float = LoopConfig.rest_depth_mm  # the rest's depth at the path's end
     # Where the tip rests after a trajectory instead (world mm), e.g. over the injection point
     # itself, to measure what the end point's placement costs; None: the trajectory's end.
     rest_world_mm: tuple[float, float, float] | None = None
@@ -81,12 +83,12 @@ class TrialConfig:
     arm_lag_s: float = 0.0
     settle_s: float = 3.0  # after the injection and the arm are done, before the end
     max_duration_s: float = 120.0
-    veto_cooldown_s: float = 1.0
+    veto_cooldown_s: float = LoopConfig.veto_cooldown_s
     # Closed loop: the cavity counts as clear below this fraction of what was injected (the
     # end rule, stricter than the benchmark's 99 % goal, so it does not define the result).
     clear_fraction: float = 0.005
     stall_s: float = 15.0  # closed loop: give up after this long without progress
-    revisit_after_s: float = 1.0  # closed loop: nothing ready this long, plan on residual blood
+    revisit_after_s: float = LoopConfig.revisit_after_s  # closed loop: then plan on what is left
     render_always: bool = False  # keep taking frames when nothing reads them (a live view)
     # A fault ends the trial (the benchmark); False: a hold a surgeon may resume waits
     # (the supervised app), and only one that needs a person at the rig ends it.
