@@ -10,9 +10,11 @@ server stops it. Why a second process: docs/architecture.md.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import logging
 import multiprocessing
+import secrets
 import threading
 import traceback
 
@@ -113,7 +115,8 @@ def _serve_aborts(supervisor, aborts) -> None:  # pragma: no cover - subprocess
             aborts.send(("error", error, traceback.format_exc()))
 
 
-def _engine_main(settings: Settings, commands, out, aborts) -> None:  # pragma: no cover
+def _engine_main(settings: Settings, view_key: str, commands, out,
+                 aborts) -> None:  # pragma: no cover
     import signal
 
     # Ctrl-C reaches the whole process group: the server stops the engine in order, so the
@@ -129,7 +132,7 @@ def _engine_main(settings: Settings, commands, out, aborts) -> None:  # pragma: 
     except Exception as error:  # noqa: BLE001 - said to the server at once, in one line
         out.send(("failed", f"{type(error).__name__}: {error}"))
         return
-    view, viser_server = make_view(settings)
+    view, viser_server = make_view(settings, view_key)
     outbox = Outbox(out)
     supervisor = Supervisor(store, outbox, settings.expiry_s,
                             settings.cooldown_s, view=view, spec=settings.spec,
@@ -205,9 +208,13 @@ class EngineClient:
         self._commands, child_commands = ctx.Pipe()
         self._aborts, child_aborts = ctx.Pipe()
         out_read, out_write = ctx.Pipe(duplex=False)
+        # The engine never holds the access token: its settings carry a throwaway one,
+        # and the 3D view gets the proxy's key derived from the real one.
+        from app.web.view_gate import view_key
+        engine_settings = dataclasses.replace(self.settings, token=secrets.token_urlsafe(24))
         self._process = ctx.Process(target=_engine_main, name="clearfield-engine",
-                                    args=(self.settings, child_commands, out_write,
-                                          child_aborts),
+                                    args=(engine_settings, view_key(self.settings.token),
+                                          child_commands, out_write, child_aborts),
                                     daemon=True)
         self._process.start()
         out_write.close()

@@ -9,8 +9,12 @@ from app.web.settings import Settings
 __all__ = ["make_view"]
 
 
-def make_view(settings: Settings):
-    """The 3D view and its viser server, or (None, None) when settings.viser_port is 0."""
+def make_view(settings: Settings, key: str | None = None):
+    """The 3D view and its viser server, or (None, None) when settings.viser_port is 0.
+
+    key: the proxy's key to viser (app.web.view_gate.view_key of the server's token);
+        the engine process is given the key, never the token.
+    """
     if not settings.viser_port:
         return None, None
     import functools
@@ -20,7 +24,8 @@ def make_view(settings: Settings):
 
     # Loopback only, whatever --host says, and gated: viser answers only the app's /viser/,
     # which needs the token (app.web.api.viser_proxy, app.web.view_gate).
-    viser_server = start_viser("127.0.0.1", settings.viser_port, key=view_key(settings.token))
+    viser_server = start_viser("127.0.0.1", settings.viser_port,
+                               key=key or view_key(settings.token))
     factory = functools.partial(FieldView3D, params=ViewParams(
         show_image=settings.show_3d_image))
     return _LazyView(viser_server, factory), viser_server

@@ -88,3 +88,44 @@ def test_token_never_in_logs(live_server, caplog, capfd):
     logged = caplog.text + out + err
     assert TOKEN not in logged
     assert live_server.settings.session_value not in logged
+
+
+def test_the_engine_process_is_not_given_the_access_token(settings, monkeypatch):
+    """The trial loop's process holds no credential: its settings carry a throwaway token
+    and its 3D view the proxy's key, derived one way from the real one."""
+    import multiprocessing
+
+    from app.web.engine import EngineClient
+    from app.web.view_gate import view_key
+
+    captured = {}
+
+    class Stop(Exception):
+        pass
+
+    class Context:
+        def __init__(self, real) -> None:
+            self.real = real
+
+        def Pipe(self, duplex=True):  # noqa: N802 - multiprocessing's name
+            return self.real.Pipe(duplex)
+
+        def Process(self, target, name, args, daemon):  # noqa: N802 - multiprocessing's name
+            captured["args"] = args
+
+            class Process:
+                def start(self) -> None:
+                    raise Stop
+
+            return Process()
+
+    real = multiprocessing.get_context("spawn")
+    monkeypatch.setattr(multiprocessing, "get_context", lambda method: Context(real))
+    try:
+        EngineClient(settings).start()
+    except Stop:
+        pass
+    engine_settings, key = captured["args"][:2]
+    assert engine_settings.token != settings.token and settings.token not in repr(
+        captured["args"])
+    assert key == view_key(settings.token) and settings.token not in key
