@@ -187,7 +187,7 @@ def _bad_databases() -> list[tuple[str, float, str]]:
 
 def _schemathesis() -> str:
     with tempfile.TemporaryDirectory() as tmp:
-        from app.web.session import TrialRequest
+        from app.supervision.session import TrialRequest
 
         settings = Settings(token=TOKEN, db_path=f"{tmp}/records.db", viser_port=0,
                             trial=TrialRequest(realtime=False), start_trial=True)

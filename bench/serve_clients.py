@@ -17,7 +17,7 @@ import time
 
 from websockets.asyncio.client import connect
 
-from app.web.frames import split_packet
+from app.supervision.frames import split_packet
 
 
 async def client(url: str, cookie: str, origin: str, delay_s: float, seconds: float) -> dict:

@@ -172,3 +172,16 @@ def test_the_ros_adapters_import_no_web_code():
     offenders = {m: sorted(d for d in deps if d.startswith("app.web"))
                  for m, deps in graph.items() if m.startswith("app.ros")}
     assert not {m: d for m, d in offenders.items() if d}
+
+
+WEB_STACK = {"fastapi", "starlette", "uvicorn", "viser", "websockets", "httpx"}
+
+
+def test_supervision_imports_no_web_code_nor_the_web_stack():
+    """app.supervision decides whether the arm moves; app.web only delivers it."""
+    graph = _module_graph()
+    for path in (ROOT / "app" / "supervision").rglob("*.py"):
+        assert not imported_modules(path) & WEB_STACK, path
+    offenders = {m: sorted(d for d in deps if d.startswith("app.web"))
+                 for m, deps in graph.items() if m.startswith("app.supervision")}
+    assert not {m: d for m, d in offenders.items() if d}

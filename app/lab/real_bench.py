@@ -3,7 +3,7 @@
 No truth comes with a user's own footage, so this measures what a user would see: the share
 of each frame the detector marks as flowing blood (`FrameResult.mask`, what `clearfield
 detect --masks` writes), the frames with a suction path ready (`FrameResult.ready`), and the
-proposals an advisory session (`clearfield serve --source CLIP`: `app.web.session`'s
+proposals an advisory session (`clearfield serve --source CLIP`: `app.supervision.session`'s
 `VideoSession`, its autonomy loop with no arm, and the supervision `Workflow` answering its
 hook, as the app's Supervisor does) would have shown a surgeon over the clip, with the clip
 time of the first. Nobody decides (`decide="wait"`: each proposal stays open until it
@@ -143,9 +143,9 @@ def _advisory_session(path: Path, decide: str):
     """The session `clearfield serve --source PATH` supervises, with the Workflow the
     Supervisor puts behind its loop's hook; returns (session, workflow, opened), where
     `opened` collects (clip time s, frame index) of each proposal a surgeon was shown."""
-    from app.web.session import SourceSpec, TrialRequest, make_session
+    from app.supervision.session import SourceSpec, TrialRequest, make_session
+    from app.supervision.workflow import Workflow
     from app.web.settings import Settings
-    from app.web.workflow import Workflow
     from core.autonomy import Decision
 
     spec = SourceSpec(source=str(path), arm="none")

@@ -45,11 +45,11 @@ class SourceUntrusted(RuntimeError):
 
 
 class RosSession:
-    """One trial on ROS (the interface of app.web.session's sessions).
+    """One trial on ROS (the interface of app.supervision.session's sessions).
 
     Args:
         request: the trial (its mode; the simulator's fields are ignored).
-        spec: what is supervised (app.web.session.SourceSpec with source "ros").
+        spec: what is supervised (app.supervision.session.SourceSpec with source "ros").
         veto_cooldown_s: after a veto, the next proposal waits this long.
     """
 

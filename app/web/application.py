@@ -14,17 +14,17 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
+from app.supervision.frames import FrameHub
+from app.supervision.store import Store
+from app.supervision.supervisor import TRIAL_SCENES, Supervisor
 from app.web.api import live, routes, viser_proxy
 from app.web.api.deps import Reader
 from app.web.api.schemas import ConfigView
 from app.web.deadman import DeadMan, Heartbeats
 from app.web.engine import EngineError
-from app.web.frames import FrameHub
 from app.web.guard import Guard
 from app.web.settings import Settings
-from app.web.store import Store
 from app.web.streams import TOTAL, Streams
-from app.web.supervisor import TRIAL_SCENES, Supervisor
 from app.web.users import Credentials
 from core.autonomy import MODES
 

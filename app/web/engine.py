@@ -18,7 +18,7 @@ import secrets
 import threading
 import traceback
 
-from app.web.frames import FrameHub
+from app.supervision.frames import FrameHub
 from app.web.settings import Settings
 
 __all__ = ["EngineClient", "EngineError"]
@@ -122,8 +122,8 @@ def _engine_main(settings: Settings, view_key: str, commands, out,
     # Ctrl-C reaches the whole process group: the server stops the engine in order, so the
     # engine itself ignores SIGINT (no traceback from a second process).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from app.web.store import Store
-    from app.web.supervisor import Supervisor
+    from app.supervision.store import Store
+    from app.supervision.supervisor import Supervisor
     from app.web.view import make_view
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -279,7 +279,7 @@ class EngineClient:
                       else "the engine process stopped answering")
         log.error("%s; the running trial is marked failed", self.death)
         try:
-            from app.web.store import Store
+            from app.supervision.store import Store
 
             store = Store(self.settings.db_path, recover=False)
             store.fail_running(self.death)
@@ -311,7 +311,7 @@ class EngineClient:
     # The records stay readable after the engine died: read straight from the file.
     def _records(self):
         if self._dead_store is None:
-            from app.web.store import Store
+            from app.supervision.store import Store
 
             self._dead_store = Store(self.settings.db_path, recover=False)
         return self._dead_store
@@ -319,14 +319,14 @@ class EngineClient:
     def trials(self) -> list[dict]:
         if self.death is None:
             return self._call("trials")
-        from app.web.supervisor import _stored_trial_view
+        from app.supervision.supervisor import _stored_trial_view
 
         return [_stored_trial_view(r) for r in self._records().trials()]
 
     def trial_status(self, trial_id: str) -> dict | None:
         if self.death is None:
             return self._call("trial_status", trial_id)
-        from app.web.supervisor import _stored_trial_view
+        from app.supervision.supervisor import _stored_trial_view
 
         row = self._records().trial(trial_id)
         return None if row is None else _stored_trial_view(row)

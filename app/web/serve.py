@@ -12,7 +12,7 @@ import os
 import sys
 
 from app.io.video import InputError
-from app.web.session import MODES, SourceSpec, TrialRequest
+from app.supervision.session import MODES, SourceSpec, TrialRequest
 from app.web.settings import TOKEN_ENV, Settings
 
 __all__ = ["ServerThread", "add_parser", "serve"]
@@ -84,7 +84,7 @@ def _cmd(args: argparse.Namespace) -> int:
     spec = SourceSpec(args.source, args.right, arm, args.loop, args.calibration,
                       args.arm_namespace, args.camera_namespace, args.ecm_namespace)
     spec.check()
-    from app.web.store import Store
+    from app.supervision.store import Store
     Store(args.db).close()  # a bad --db fails here, in one line, before anything runs
     spec.probe()  # a source or calibration that cannot be used stops here, before the server
     trial = TrialRequest(scene=args.scene, injection=args.injection, seed=args.seed,
@@ -108,11 +108,11 @@ def build(settings: Settings, engine: bool = True):
     engine: run the trial loop in its own process (app.web.engine), as `clearfield serve`
         does; otherwise in a thread of this one (tests, and the 3D view in-process).
     """
+    from app.supervision.frames import FrameHub
+    from app.supervision.store import Store
+    from app.supervision.supervisor import Supervisor
     from app.web.application import create_app
     from app.web.engine import EngineClient
-    from app.web.frames import FrameHub
-    from app.web.store import Store
-    from app.web.supervisor import Supervisor
     from app.web.view import make_view
 
     if engine:

@@ -7,7 +7,8 @@ import os
 import secrets
 from dataclasses import dataclass, field
 
-from app.web.session import SourceSpec, TrialRequest
+from app.supervision.session import SourceSpec, TrialRequest
+from app.supervision.supervisor import COOLDOWN_S, EXPIRY_S
 
 __all__ = ["Settings"]
 
@@ -42,8 +43,8 @@ class Settings:
             and 127.0.0.1 by default.
         expiry_s: an undecided proposal expires after this long (simulated seconds).
         cooldown_s: after a veto, the next proposal waits this long.
-        trial: the trial started with the server (app.web.session.TrialRequest).
-        spec: what is supervised (app.web.session.SourceSpec): the simulated cavity by
+        trial: the trial started with the server (app.supervision.session.TrialRequest).
+        spec: what is supervised (app.supervision.session.SourceSpec): the simulated cavity by
             default, or a video or camera with no arm.
         start_trial: start `trial` when the server starts.
         wait_for_dashboard: with start_trial, start it only when the first dashboard of a
@@ -60,8 +61,8 @@ class Settings:
                        or secrets.token_urlsafe(24), repr=False)
     db_path: str = "clearfield.db"
     allowed_hosts: tuple[str, ...] = ()
-    expiry_s: float = 30.0
-    cooldown_s: float = 2.0
+    expiry_s: float = EXPIRY_S
+    cooldown_s: float = COOLDOWN_S
     trial: TrialRequest = TrialRequest()
     spec: SourceSpec = SourceSpec()
     start_trial: bool = True

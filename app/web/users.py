@@ -122,7 +122,7 @@ class UserBook:
     """
 
     def __init__(self, path: str | Path) -> None:
-        from app.web.store import StoreError, _cause, _prepare
+        from app.supervision.store import StoreError, _cause, _prepare
 
         self.path = Path(path)
         _prepare(self.path)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from app.supervision.frames import split_packet
 from app.web.application import create_app
-from app.web.frames import split_packet
 from tests.app.conftest import AUTH, TOKEN, wait_for
 
 TRIAL = {"scene": "cavity", "injection": "top-left", "seed": 3, "mode": "closed-loop",

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from app.web.session import TrialRequest
+from app.supervision.session import TrialRequest
 from app.web.settings import Settings
 from tests.app.conftest import TOKEN, LiveServer
 

@@ -131,7 +131,7 @@ def test_keyboard_shortcuts(live_server, browser):
 
 @pytest.fixture
 def video_server(tmp_path):
-    from app.web.session import SourceSpec
+    from app.supervision.session import SourceSpec
     from app.web.settings import Settings
     from tests.app.conftest import LiveServer
     from tests.fixtures.bleed_video import write_bleed_video
@@ -252,7 +252,7 @@ def test_the_3d_view_runs_behind_the_token_under_its_policy(tmp_path, browser):
 def test_an_observer_watching_a_quiet_field_is_told_why_nothing_is_proposed(tmp_path, browser):
     """Nothing bleeds: the panel says so ("no flowing blood detected") rather than leaving
     the surgeon to guess; and an observer's dashboard offers no decision and no abort."""
-    from app.web.session import SourceSpec
+    from app.supervision.session import SourceSpec
     from app.web.settings import Settings
     from app.web.users import OBSERVER, UserBook
     from tests.app.conftest import LiveServer

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from app.supervision.session import TrialRequest
 from app.web.engine import EngineClient
-from app.web.session import TrialRequest
 from app.web.settings import Settings
 from tests.app.conftest import TOKEN, wait_for
 

@@ -104,10 +104,10 @@ def test_an_approval_that_cannot_be_recorded_does_not_act(live_server):
 def test_the_loop_survives_a_store_that_fails_as_an_execution_ends(tmp_path):
     """Headless, in-process: the store is locked while an execution ends and the trial
     goes on; the loop keeps ticking, the next trial runs, and the records catch up."""
-    from app.web.frames import FrameHub
-    from app.web.session import TrialRequest
-    from app.web.store import Store
-    from app.web.supervisor import Supervisor
+    from app.supervision.frames import FrameHub
+    from app.supervision.session import TrialRequest
+    from app.supervision.store import Store
+    from app.supervision.supervisor import Supervisor
 
     path = str(tmp_path / "records.db")
     supervisor = Supervisor(Store(path), FrameHub(), expiry_s=60.0, cooldown_s=0.2,

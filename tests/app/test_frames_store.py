@@ -8,8 +8,8 @@ import threading
 
 import numpy as np
 
-from app.web.frames import FrameHub, encode_packet, split_packet
-from app.web.store import Store
+from app.supervision.frames import FrameHub, encode_packet, split_packet
+from app.supervision.store import Store
 
 
 def packet(seq: int):

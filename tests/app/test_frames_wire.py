@@ -1,4 +1,4 @@
-"""The frame packet has one schema (app.web.frames.HEADER_FIELDS): what the server sends
+"""The frame packet has one schema (app.supervision.frames.HEADER_FIELDS): what the server sends
 holds to it, and the dashboard's reader (static/app.js) reads nothing else and the same
 byte layout. A field renamed on one side fails here, not in a surgeon's browser."""
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.web.frames import HEADER_FIELDS, encode_packet, split_packet
+from app.supervision.frames import HEADER_FIELDS, encode_packet, split_packet
 
 APP_JS = Path(__file__).resolve().parents[2] / "static" / "app.js"
 

@@ -8,11 +8,11 @@ import httpx
 import numpy as np
 import pytest
 
+from app.supervision.frames import FrameHub
+from app.supervision.store import Store
+from app.supervision.supervisor import Supervisor
 from app.web.application import create_app
-from app.web.frames import FrameHub
 from app.web.serve import ServerThread
-from app.web.store import Store
-from app.web.supervisor import Supervisor
 from tests.app.conftest import AUTH, wait_for
 
 pytestmark = pytest.mark.slow

@@ -11,7 +11,7 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from app.web.frames import split_packet
+from app.supervision.frames import split_packet
 from tests.app.conftest import AUTH, TOKEN, wait_for
 
 TRIAL = {"scene": "cavity", "injection": "top-right", "seed": 2, "mode": "closed-loop",

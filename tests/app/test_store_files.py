@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from app.web.store import Store, StoreError
+from app.supervision.store import Store, StoreError
 
 
 def mode(path) -> int:

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import time
 
-from app.web.frames import FrameHub
-from app.web.store import Store
-from app.web.supervisor import Supervisor, TrialRequest
+from app.supervision.frames import FrameHub
+from app.supervision.store import Store
+from app.supervision.supervisor import Supervisor, TrialRequest
 from tests.app.conftest import wait_for
 
 
@@ -66,7 +66,7 @@ def test_auto_approve_is_the_supervisors_policy_not_only_the_routes(tmp_path):
     script) cannot start a self-approving trial on a server not started for it."""
     import pytest
 
-    from app.web.session import TrialRequestError
+    from app.supervision.session import TrialRequestError
 
     supervisor = Supervisor(Store(tmp_path / "r.db"), FrameHub())
     with pytest.raises(TrialRequestError, match="--allow-auto-approve"):

@@ -20,13 +20,13 @@ from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
-import app.web.supervisor as supervisor_module
-from app.web.frames import FrameHub
-from app.web.recorder import StoreUnavailable
-from app.web.session import TrialRequest
-from app.web.store import Store
-from app.web.supervisor import Supervisor
-from app.web.workflow import ProposalStatus, WorkflowError
+import app.supervision.supervisor as supervisor_module
+from app.supervision.frames import FrameHub
+from app.supervision.recorder import StoreUnavailable
+from app.supervision.session import TrialRequest
+from app.supervision.store import Store
+from app.supervision.supervisor import Supervisor
+from app.supervision.workflow import ProposalStatus, WorkflowError
 from core.autonomy import AutonomyLoop, LoopConfig, Phase, wait
 from tests.mocks.arm import FakeArm
 from tests.mocks.world import FakeValve, FlatDepth, ManualClock, ScriptedCamera, calibration
@@ -36,7 +36,7 @@ FRAMES, _ = _stream(frames=240, front_px_per_frame=4)
 
 
 class MemorySession:
-    """A session (app.web.session's interface) over the in-memory world: a scripted camera
+    """A session (app.supervision.session's interface) over the in-memory world: a scripted camera
     of a growing stream, flat depth, the fake arm and valve, on a manual clock."""
 
     kind = "memory"

@@ -14,7 +14,7 @@ import httpx
 import numpy as np
 import pytest
 
-from app.web.session import SourceSpec
+from app.supervision.session import SourceSpec
 from app.web.settings import Settings
 from tests.app.conftest import AUTH, TOKEN, LiveServer, wait_for
 from tests.fixtures.bleed_video import write_bleed_video

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from app.web.workflow import Conflict, NotFound, Phase, ProposalStatus, Workflow
+from app.supervision.workflow import Conflict, NotFound, Phase, ProposalStatus, Workflow
 from core.autonomy import Decision, Proposal
 
 

@@ -81,7 +81,7 @@ def test_the_valve_opens_and_closes_the_simulated_tip(ral, sim_ros):
 @pytest.mark.slow
 def test_the_session_takes_intrinsics_from_camera_info_and_the_pose_from_the_file(sim_ros):
     from app.ros.session import RosSession
-    from app.web.session import SourceSpec, TrialRequest
+    from app.supervision.session import SourceSpec, TrialRequest
     from core.ports import Calibration
 
     wait_until(lambda: sim_ros.registration.exists(), 30, "the registration file")

@@ -7,9 +7,9 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, WebSocket, status
 
+from app.supervision.supervisor import Supervisor
 from app.web.guard import COOKIE
 from app.web.settings import Settings
-from app.web.supervisor import Supervisor
 from app.web.users import Credentials, Grant
 
 __all__ = ["COOKIE", "Decider", "Reader", "ReaderGrant", "ReaderName", "SettingsDep",

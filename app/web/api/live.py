@@ -1,7 +1,7 @@
 """The live channel (WebSocket) and the plain video feed (MJPEG).
 
 /api/live sends two kinds of message: text, the state as JSON (each new snapshot: about 10
-a second, and at once after each decision); binary, frame packets (app.web.frames). A client
+a second, and at once after each decision); binary, frame packets (app.supervision.frames). A client
 acknowledges each frame packet with the text "ack"; the next one goes out only then, and
 it is the newest there is, so a slow client skips frames instead of queueing them. A
 dashboard also sends "alive" four times a second: the dead-man (app.web.deadman) holds a

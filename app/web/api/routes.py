@@ -1,4 +1,4 @@
-"""The REST routes: thin; the work is in app.web.supervisor and app.web.workflow."""
+"""The REST routes: thin; the work is in app.supervision.supervisor and app.supervision.workflow."""
 
 from __future__ import annotations
 
@@ -8,6 +8,9 @@ from typing import Annotated
 import anyio
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 
+from app.supervision.recorder import StoreUnavailable
+from app.supervision.session import TrialRequest, TrialRequestError
+from app.supervision.workflow import Conflict, NotFound
 from app.web.api.deps import (
     COOKIE,
     Decider,
@@ -31,9 +34,6 @@ from app.web.api.schemas import (
     TrialView,
     VetoBody,
 )
-from app.web.recorder import StoreUnavailable
-from app.web.session import TrialRequest, TrialRequestError
-from app.web.workflow import Conflict, NotFound
 
 __all__ = ["answers", "router"]
 

@@ -11,8 +11,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
-from app.web.session import TRIAL_SCENES, TrialRequest
-from app.web.workflow import ProposalStatus
+from app.supervision.session import TRIAL_SCENES, TrialRequest
+from app.supervision.workflow import ProposalStatus
 from core.autonomy import Mode, Phase
 from sim.scenes import get_scene
 
@@ -61,7 +61,7 @@ class ErrorBody(BaseModel):
 
 # -- requests -------------------------------------------------------------------------------
 class TrialCreate(BaseModel):
-    """A trial to start: the wire form of app.web.session.TrialRequest (its defaults).
+    """A trial to start: the wire form of app.supervision.session.TrialRequest (its defaults).
     Strict: no "yes" for true, no "5" for 5."""
 
     model_config = ConfigDict(extra="forbid", strict=True)

@@ -22,18 +22,17 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from app.web.frames import FrameHub, encode_packet
-from app.web.recorder import Recorder, StoreUnavailable
-from app.web.session import (
+from app.supervision.frames import FrameHub, encode_packet
+from app.supervision.recorder import Recorder, StoreUnavailable
+from app.supervision.session import (
     TRIAL_SCENES,
     SourceSpec,
     TrialRequest,
     TrialRequestError,
     make_session,
 )
-from app.web.settings import Settings
-from app.web.store import Store
-from app.web.workflow import (
+from app.supervision.store import Store
+from app.supervision.workflow import (
     Conflict,
     Event,
     NotFound,
@@ -52,6 +51,8 @@ log = logging.getLogger("clearfield.supervisor")
 STATE_PERIOD_S = 0.1  # the live state's refresh period (loop seconds)
 MAX_BEHIND_S = 0.25  # real time: a loop this far behind the wall clock lets the debt go
 # The loop's own events that go into the records (after the loop has acted on them).
+EXPIRY_S = 30.0  # an undecided proposal expires after this long (session seconds)
+COOLDOWN_S = 2.0  # after a veto, the next proposal waits this long
 READ_WAIT_S = 0.5  # a read waits this long at most for the records queued before it
 STORE_TIMEOUT_S = 5.0  # how long a decision that must be recorded first waits for the store
 _K = LoopEventKind
@@ -74,7 +75,7 @@ class _Live:
 
     id: str
     request: TrialRequest
-    session: object  # app.web.session.SimSession | VideoSession
+    session: object  # app.supervision.session.SimSession | VideoSession
     workflow: Workflow
     status: str = "running"
     error: str | None = None
@@ -100,11 +101,11 @@ class Supervisor:
         allow_auto_approve: whether a trial may approve its own proposals (the simulated
             arm only, and only where the server was started so).
         sessions: makes a trial's session, `(request, spec, veto_cooldown_s) -> session`
-            (app.web.session.make_session; a test's own world in memory).
+            (app.supervision.session.make_session; a test's own world in memory).
     """
 
-    def __init__(self, store: Store, hub: FrameHub, expiry_s: float = Settings.expiry_s,
-                 cooldown_s: float = Settings.cooldown_s, view=None,
+    def __init__(self, store: Store, hub: FrameHub, expiry_s: float = EXPIRY_S,
+                 cooldown_s: float = COOLDOWN_S, view=None,
                  view_period_s: float = 1 / 15, spec: SourceSpec | None = None,
                  allow_auto_approve: bool = False, sessions=make_session) -> None:
         self.store, self.hub, self.spec = store, hub, spec or SourceSpec()
