@@ -185,3 +185,10 @@ def test_supervision_imports_no_web_code_nor_the_web_stack():
     offenders = {m: sorted(d for d in deps if d.startswith("app.web"))
                  for m, deps in graph.items() if m.startswith("app.supervision")}
     assert not {m: d for m, d in offenders.items() if d}
+
+
+def test_the_supervision_files_stay_readable():
+    """Split by concern: no file of app.supervision over 400 lines."""
+    long = {p.name: n for p in (ROOT / "app" / "supervision").glob("*.py")
+            if (n := len(p.read_text().splitlines())) > 400}
+    assert not long, long

@@ -319,17 +319,17 @@ class EngineClient:
     def trials(self) -> list[dict]:
         if self.death is None:
             return self._call("trials")
-        from app.supervision.supervisor import _stored_trial_view
+        from app.supervision.live import stored_trial_view
 
-        return [_stored_trial_view(r) for r in self._records().trials()]
+        return [stored_trial_view(r) for r in self._records().trials()]
 
     def trial_status(self, trial_id: str) -> dict | None:
         if self.death is None:
             return self._call("trial_status", trial_id)
-        from app.supervision.supervisor import _stored_trial_view
+        from app.supervision.live import stored_trial_view
 
         row = self._records().trial(trial_id)
-        return None if row is None else _stored_trial_view(row)
+        return None if row is None else stored_trial_view(row)
 
     def proposal(self, proposal_id: str) -> dict | None:
         if self.death is None:

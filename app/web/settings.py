@@ -7,8 +7,8 @@ import os
 import secrets
 from dataclasses import dataclass, field
 
+from app.supervision.live import COOLDOWN_S, EXPIRY_S
 from app.supervision.session import SourceSpec, TrialRequest
-from app.supervision.supervisor import COOLDOWN_S, EXPIRY_S
 
 __all__ = ["Settings"]
 

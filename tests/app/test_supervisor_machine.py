@@ -20,7 +20,7 @@ from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
-import app.supervision.supervisor as supervisor_module
+import app.supervision.live as supervisor_module  # the supervisor's limits
 from app.supervision.frames import FrameHub
 from app.supervision.recorder import StoreUnavailable
 from app.supervision.session import TrialRequest

@@ -1,0 +1,89 @@
+"""The running trial (`Live`), the supervisor's limits, and the views of what it holds:
+shared by the supervisor's decisions (app.supervision.supervisor), its ticks
+(app.supervision.pacing) and its reads (app.supervision.reads)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from app.supervision.session import (
+    TrialRequest,
+)
+from app.supervision.workflow import (
+    Phase,
+    ProposalRecord,
+    Workflow,
+)
+from core.autonomy import LoopEventKind
+
+log = logging.getLogger("clearfield.supervisor")
+
+STATE_PERIOD_S = 0.1  # the live state's refresh period (loop seconds)
+MAX_BEHIND_S = 0.25  # real time: a loop this far behind the wall clock lets the debt go
+# The loop's own events that go into the records (after the loop has acted on them).
+EXPIRY_S = 30.0  # an undecided proposal expires after this long (session seconds)
+COOLDOWN_S = 2.0  # after a veto, the next proposal waits this long
+READ_WAIT_S = 0.5  # a read waits this long at most for the records queued before it
+STORE_TIMEOUT_S = 5.0  # how long a decision that must be recorded first waits for the store
+_K = LoopEventKind
+RECORDED_LOOP_EVENTS = (_K.FAULT, _K.DECLINED, _K.SKIPPED, _K.VALVE, _K.REFERENCE, _K.STOP,
+                        _K.PAUSED, _K.RESUME, _K.REGISTRATION, _K.REGISTRATION_HOLD,
+                        _K.SCOPE_MOVED)
+
+PHASE_TEXT = {
+    Phase.DETECTING: "Watching for flowing blood",
+    Phase.PROPOSED: "A suction trajectory waits for your decision",
+    Phase.EXECUTING: "The arm follows the approved trajectory",
+    Phase.HOLDING: "Holding: no more proposals in this trial",
+    Phase.DONE: "Finished",
+}
+
+
+@dataclass
+class Live:
+    """The running trial and what belongs to it alone."""
+
+    id: str
+    request: TrialRequest
+    session: object  # app.supervision.session.SimSession | VideoSession
+    workflow: Workflow
+    status: str = "running"
+    error: str | None = None
+    execution_started: bool = False  # the trial took up the approved proposal
+    wall_start: float = 0.0
+    sim_start: float = 0.0
+    last_frame: object = None
+    arm: dict | None = None  # the arm's last state once the trial has ended
+    view_s: float = -1.0  # the simulated time of the last 3D view update
+    view_failed: bool = False
+
+
+def proposal_view(record: ProposalRecord, now_s: float) -> dict:
+    return {**record.summary(now_s), "path_px": record.path_px_list,
+            "path_world_mm": record.path_world_mm_list,
+            "decided_s": record.decided_s, "decided_by": record.decided_by}
+
+
+def stored_trial_view(row: dict) -> dict:
+    return {"id": row["id"], "status": row["status"], "error": row["error"],
+            "created_at": row["created_at"], "ended_at": row["ended_at"], **row["config"],
+            "metrics": row["metrics"]}
+
+
+
+def registration_view(loop, now_s: float) -> dict | None:
+    """The camera-to-arm registration as the dashboard shows it, or None without an arm."""
+    if loop.T_base_camera is None or loop.advisory:
+        return None
+    if loop.registration is None:
+        return {"mode": "fixed", "source": "prior", "pairs": 0}
+    return {"mode": "online", **loop.registration.summary(now_s)}
+
+
+def resume_view(loop) -> dict | None:
+    """Whether the loop's hold can be resumed now, and why not; None when not holding."""
+    if loop.fault is None:
+        return None
+    refusal = loop.resume_refusal()
+    return {"possible": refusal is None, "why": refusal}
