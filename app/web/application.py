@@ -15,6 +15,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from app.supervision.frames import FrameHub
+from app.supervision.ports import SupervisorPort
 from app.supervision.store import Store
 from app.supervision.supervisor import TRIAL_SCENES, Supervisor
 from app.web.api import live, routes, viser_proxy
@@ -51,7 +52,7 @@ frames). It takes the bearer header or the session cookie, and refuses a foreign
 log = logging.getLogger("clearfield.server")
 
 
-def create_app(settings: Settings, supervisor: Supervisor | None = None,
+def create_app(settings: Settings, supervisor: SupervisorPort | None = None,
                viser_port: int | None = None) -> FastAPI:
     """The FastAPI app around a supervision session.
 

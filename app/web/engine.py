@@ -1,8 +1,9 @@
 """The supervision session in its own process, so the web server never holds its interpreter.
 
 `clearfield serve` runs the `Supervisor` (the session, its workflow, the records, the 3D
-view) in an engine process; the web server talks to it through `EngineClient`, which has
-the Supervisor's methods (`COMMANDS`). Commands go over one pipe, one at a time, and come
+view) in an engine process; the web server talks to it through `EngineClient`, which
+implements `app.supervision.ports.SupervisorPort` call by call (the engine takes the
+commands in `COMMANDS` and nothing else). Commands go over one pipe, one at a time, and come
 back with the result or the very exception raised; frame packets and state snapshots come
 back over a second, each frame encoded once, in the engine. The engine ignores SIGINT: the
 server stops it. Why a second process: docs/architecture.md.
@@ -378,10 +379,24 @@ class EngineClient:
             raise reply[1]
         return reply[1]
 
-    def __getattr__(self, name: str):
-        if name in COMMANDS:
-            return lambda *args, **kwargs: self._call(name, *args, **kwargs)
-        raise AttributeError(name)
+    # The rest of SupervisorPort (app.supervision.ports), each a command to the engine.
+    def approve(self, proposal_id: str, actor: str):
+        return self._call("approve", proposal_id, actor)
+
+    def veto(self, proposal_id: str, actor: str, reason: str | None):
+        return self._call("veto", proposal_id, actor, reason)
+
+    def resume(self, actor: str) -> dict:
+        return self._call("resume", actor)
+
+    def current_proposal(self) -> dict | None:
+        return self._call("current_proposal")
+
+    def tick_log_start(self) -> None:
+        return self._call("tick_log_start")
+
+    def tick_log_stop(self) -> tuple[list, float]:
+        return self._call("tick_log_stop")
 
     def state(self) -> dict:
         return self._state[1] if self._state else self._call("state")

@@ -7,7 +7,7 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, WebSocket, status
 
-from app.supervision.supervisor import Supervisor
+from app.supervision.ports import SupervisorPort
 from app.web.guard import COOKIE
 from app.web.settings import Settings
 from app.web.users import Credentials, Grant
@@ -20,7 +20,7 @@ def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_supervisor(request: Request) -> Supervisor:
+def get_supervisor(request: Request) -> SupervisorPort:
     return request.app.state.supervisor
 
 
@@ -100,7 +100,7 @@ def websocket_grant(websocket: WebSocket) -> Grant | None:
     return grant or None
 
 
-SupervisorDep = Annotated[Supervisor, Depends(get_supervisor)]
+SupervisorDep = Annotated[SupervisorPort, Depends(get_supervisor)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 Reader = Depends(require_reader)
 Decider = Annotated[str, Depends(require_decider)]  # who decided: a surgeon's name
