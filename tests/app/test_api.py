@@ -16,6 +16,18 @@ TRIAL = {"scene": "cavity", "injection": "top-left", "seed": 3, "mode": "closed-
          "auto_approve": False, "realtime": False}
 
 
+@pytest.fixture(params=["in-process", "engine"])
+def decider(request, settings):
+    """The app over either implementation of SupervisorPort: the Supervisor in this
+    process, or the engine's client with the Supervisor in a process of its own (as
+    `clearfield serve` runs it). The decisions' tests run against both."""
+    from app.web.engine import EngineClient
+
+    supervisor = EngineClient(settings) if request.param == "engine" else None
+    with TestClient(create_app(settings, supervisor)) as c:
+        yield c
+
+
 def start(client, **changes) -> str:
     response = client.post("/api/trials", json={**TRIAL, **changes}, headers=AUTH)
     assert response.status_code == 201, response.text
@@ -111,7 +123,8 @@ def test_malformed_json_is_422(client):
     assert response.status_code == 422 and "invalid request" in response.json()["detail"]
 
 
-def test_abort_with_nothing_executing_is_a_no_op(client):
+def test_abort_with_nothing_executing_is_a_no_op(decider):
+    client = decider
     response = client.post("/api/abort", headers=AUTH)
     assert response.status_code == 200 and response.json()["aborted"] is False
     start(client)
@@ -119,7 +132,8 @@ def test_abort_with_nothing_executing_is_a_no_op(client):
     assert response.json()["aborted"] is False
 
 
-def test_veto_then_approve_is_409_and_double_approve_is_idempotent(client):
+def test_veto_then_approve_is_409_and_double_approve_is_idempotent(decider):
+    client = decider
     start(client)
     first = open_proposal(client)
     vetoed = client.post(f"/api/proposals/{first['id']}/veto", json={"reason": "too near"},
@@ -142,7 +156,8 @@ def test_veto_then_approve_is_409_and_double_approve_is_idempotent(client):
     assert stored["status"] == "vetoed" and len(stored["path_px"]) >= 2
 
 
-def test_abort_holds_the_arm(client):
+def test_abort_holds_the_arm(decider):
+    client = decider
     start(client)
     proposal = open_proposal(client)
     before = np.array(client.get("/api/state", headers=AUTH).json()["arm"]["tip_world_mm"])
@@ -192,7 +207,8 @@ def test_a_decision_is_written_before_it_takes_effect(client):
     assert client.get("/api/state", headers=AUTH).json()["phase"] == "PROPOSED"
 
 
-def test_new_trial_replaces_the_running_one(client):
+def test_new_trial_replaces_the_running_one(decider):
+    client = decider
     first = start(client)
     second = start(client, injection="bottom-left")
     assert client.get(f"/api/trials/{first}", headers=AUTH).json()["status"] == "aborted"
