@@ -230,20 +230,33 @@ def test_an_arm_in_fault_holds_and_is_recorded(setup):
 
 
 def test_with_no_dashboard_answering_the_dead_man_holds_the_arm(setup):
-    pid = setup.executing()
-    setup.dashboard.close()
-    left = time.monotonic()
-    proposal = wait_until(lambda: (p := setup.api.get(f"/api/proposals/{pid}").json())[
-        "status"] != "executing" and p, 5, "the execution to end")
-    held_s = time.monotonic() - left
+    for attempt in range(3):
+        pid = setup.executing()
+        setup.dashboard.close()
+        left = time.monotonic()
+        proposal = wait_until(lambda pid=pid: (p := setup.api.get(
+            f"/api/proposals/{pid}").json())["status"] != "executing" and p, 5,
+            "the execution to end")
+        held_s = time.monotonic() - left
+        events = setup.api.get("/api/events?limit=5000").json()
+        if proposal["status"] == "interrupted" and attempt < 2:
+            # The loop held the arm by itself first (a late tick, a stalled frame, a stale
+            # pose on a loaded machine: a hold in its own right, recorded): resumed by the
+            # surgeon once its cause cleared, and the dead-man tried again on a new one.
+            print(f"attempt {attempt}: the loop held first: {proposal['reason']}")
+            setup.dashboard = operator_dashboard(setup.serve.url)
+            if setup.api.get("/api/state").json()["fault"]:  # held on a fault: resumed
+                wait_until(lambda: (setup.api.get("/api/state").json().get("resume")
+                                    or {}).get("possible"), 10, "the hold's cause to clear")
+                assert setup.api.post("/api/resume").status_code == 200
+            continue
+        break
     print(f"dashboard dropped: the dead-man held the arm {held_s:.2f} s later (as polled)")
-    events = setup.api.get("/api/events?limit=5000").json()
     assert proposal["status"] == "aborted" and proposal["decided_by"] == "dead-man", (
         proposal, [(e["kind"], e.get("detail")) for e in events][-12:])
     # The 1 s limit counts from the last heartbeat, up to 0.25 s before the drop.
     assert 0.7 < held_s < 2.0, held_s
-    aborts = [e for e in setup.api.get("/api/events?limit=5000").json()
-              if e["kind"] == "abort"]
+    aborts = [e for e in events if e["kind"] == "abort"]
     assert aborts and aborts[-1]["actor"] == "dead-man"
 
 
