@@ -31,9 +31,11 @@ demo-detect: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-# The quick lane: lint, then the tests not marked slow, in parallel (about a minute here).
+# The quick lane: lint, the supervision package's types, then the tests not marked slow, in
+# parallel (about two minutes here).
 check: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(PY) -m mypy
 	$(PY) -m pytest -q -m "not slow" -n 2 -p no:cacheprovider
 
 bench: $(STAMP)

@@ -15,6 +15,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -69,7 +70,7 @@ def encode_packet(seq: int, image_bgr: np.ndarray, layers: dict | None, time_s: 
     ok, jpeg = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
-    header = {"seq": seq, "time_s": time_s, "sent_at": time.time(),
+    header: dict[str, Any] = {"seq": seq, "time_s": time_s, "sent_at": time.time(),
               "width": int(image_bgr.shape[1]), "height": int(image_bgr.shape[0])}
     png = b""
     if layers is not None:

@@ -5,11 +5,18 @@ shared by the supervisor's decisions (app.supervision.supervisor), its ticks
 from __future__ import annotations
 
 import logging
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
+from app.supervision.frames import FrameHub
+from app.supervision.ports import Session
+from app.supervision.recorder import Recorder
 from app.supervision.session import (
     TrialRequest,
 )
+from app.supervision.store import Store
 from app.supervision.workflow import (
     Phase,
     ProposalRecord,
@@ -46,7 +53,7 @@ class Live:
 
     id: str
     request: TrialRequest
-    session: object  # app.supervision.session.SimSession | VideoSession
+    session: Session  # app.supervision.session.SimSession, VideoSession, app.ros RosSession
     workflow: Workflow
     status: str = "running"
     error: str | None = None
@@ -87,3 +94,27 @@ def resume_view(loop) -> dict | None:
         return None
     refusal = loop.resume_refusal()
     return {"possible": refusal is None, "why": refusal}
+
+
+class SupervisorState:
+    """What the supervisor's parts share (app.supervision.supervisor sets it up; pacing and
+    reads use it), declared once so that each part says what it reads."""
+
+    store: Store
+    hub: FrameHub
+    recorder: Recorder
+    view: Any  # the 3D view: reset(trial), update(trial); None without one
+    view_period_s: float
+    _lock: threading.RLock
+    _live: Live | None
+    _stop: threading.Event
+    _wake: threading.Event
+    _seq: int
+    tick_log: list[tuple[float, float, float]]
+    keep_tick_log: bool
+    slipped_s: float
+    listeners: list[Callable[[int], None]]
+    last_event_seq: int
+    _state: tuple[int, dict, str] | None
+    _state_sim_s: float
+    _dirty: bool

@@ -12,7 +12,9 @@ import traceback
 from app.supervision import live as limits
 from app.supervision.frames import encode_packet
 from app.supervision.live import RECORDED_LOOP_EVENTS, Live, log
+from app.supervision.reads import Reads
 from app.supervision.recorder import StoreUnavailable
+from app.supervision.session import SimSession
 from app.supervision.workflow import (
     Conflict,
     Event,
@@ -22,8 +24,9 @@ from app.supervision.workflow import (
 from core.autonomy import Decision, LoopEvent, Proposal
 
 
-class Pacing:
-    """The supervisor's loop thread and its bookkeeping (a part of `Supervisor`)."""
+class Pacing(Reads):
+    """The supervisor's loop thread and its bookkeeping (a part of `Supervisor`; it
+    refreshes the state its reads answer with)."""
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -78,7 +81,7 @@ class Pacing:
                                                      session.loop.fault
                                                      or session.loop.interrupted))
                 live.execution_started = False
-        if (self.view is not None and session.kind == "sim"
+        if (self.view is not None and isinstance(session, SimSession)
                 and now - live.view_s >= self.view_period_s):
             live.view_s = now
             try:
@@ -115,7 +118,8 @@ class Pacing:
         except StoreUnavailable as error:
             log.error("an automatic approval could not be recorded (%s): nothing moves", error)
             events = [e for e in events if e.kind != "approve"]
-            events += live.workflow.void_approval(approves[0].proposal_id, live.session.time_s,
+            events += live.workflow.void_approval(str(approves[0].proposal_id),
+                                                  live.session.time_s,
                                                   f"the approval could not be recorded: {error}")
             self._write(live, events)
             return Decision.VETO
@@ -139,7 +143,7 @@ class Pacing:
             layers = {"probability": result.probability.copy(), "region": result.region.copy(),
                       "age": result.age.copy(), "start": result.start, "end": result.end,
                       "trajectory": result.trajectory.copy()}
-        extra = {"trial_id": live.id, "phase": str(live.workflow.phase)}
+        extra: dict[str, object] = {"trial_id": live.id, "phase": str(live.workflow.phase)}
         record = live.workflow.current
         if record is not None:
             extra["proposal"] = {"id": record.id, "status": str(record.status),
@@ -174,7 +178,7 @@ class Pacing:
         store refuses)."""
         writes = []
         for event in events:
-            if event.kind == "proposal":
+            if event.kind == "proposal" and event.proposal_id is not None:
                 record = live.workflow.proposals[event.proposal_id]
                 summary = record.summary(event.time_s)
                 writes.append(functools.partial(
@@ -182,8 +186,8 @@ class Pacing:
                     record.path_world_mm_list))
             writes.append(functools.partial(self._add_event, live.id, event))
             if event.proposal_id is not None and event.kind != "proposal":
-                record = live.workflow.proposals.get(event.proposal_id)
-                new_status = status or (str(record.status) if record else None)
+                found = live.workflow.proposals.get(event.proposal_id)
+                new_status = status or (str(found.status) if found else None)
                 if new_status:
                     writes.append(functools.partial(
                         self.store.set_proposal_status, event.proposal_id, new_status,

@@ -9,6 +9,7 @@ import json
 from app.supervision import live as limits
 from app.supervision.live import (
     Live,
+    SupervisorState,
     proposal_view,
     registration_view,
     resume_view,
@@ -21,7 +22,7 @@ from app.supervision.workflow import (
 )
 
 
-class Reads:
+class Reads(SupervisorState):
     """What the supervisor answers without changing anything (a part of `Supervisor`)."""
 
     def _caught_up(self) -> None:
@@ -92,12 +93,15 @@ class Reads:
             with self._lock:
                 self._refresh_state()
                 cached = self._state
+        assert cached is not None  # _refresh_state sets it
         return cached[1]
 
     def state_json(self) -> tuple[int, str]:
         """(version, the state as JSON): encoded once for every live client."""
         self.state()
-        version, _, text = self._state
+        state = self._state
+        assert state is not None  # state() refreshed it
+        version, _, text = state
         return version, text
 
     def _refresh_state(self) -> None:

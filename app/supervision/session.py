@@ -18,7 +18,7 @@ from app.io.video import InputError, VideoSource
 from core import PipelineConfig
 from core.autonomy import MODES, AutonomyLoop, LoopConfig, Mode, Phase, wait
 from core.control import TICK_S
-from core.ports import Calibration, Clock, SteppingClock, StereoDepth, WallClock
+from core.ports import Calibration, Clock, FrameSource, SteppingClock, StereoDepth, WallClock
 from sim.scenes import get_scene
 from sim.trial import Trial, TrialConfig
 
@@ -257,6 +257,7 @@ class VideoSession:
         self.request, self.spec = request, spec
         device = spec.source.isdigit()
         self.clock: Clock = WallClock() if device else SteppingClock()
+        self.frames: FrameSource
         if device:
             self.frames = CameraSource(int(spec.source), self.clock,
                                        None if spec.right is None else int(spec.right))

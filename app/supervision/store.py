@@ -182,12 +182,13 @@ class Store:
                 "VALUES (?, ?, ?, ?, ?, ?, ?)",
                 (time.time(), trial_id, time_s, kind, proposal_id, actor,
                  json.dumps(detail or {})))
-            return int(cursor.lastrowid)
+            return int(cursor.lastrowid or 0)
 
     def events(self, after: int = 0, limit: int = 1000, trial_id: str | None = None
                ) -> list[dict]:
         """The audit log, oldest first (newest last), from sequence number `after` on."""
-        sql, args = "SELECT * FROM events WHERE seq > ?", [after]
+        sql = "SELECT * FROM events WHERE seq > ?"
+        args: list[object] = [after]
         if trial_id is not None:
             sql += " AND trial_id = ?"
             args.append(trial_id)

@@ -21,10 +21,10 @@ from collections.abc import Callable
 from app.supervision.frames import FrameHub
 from app.supervision.live import COOLDOWN_S, EXPIRY_S, Live
 from app.supervision.pacing import Pacing
-from app.supervision.reads import Reads
 from app.supervision.recorder import Recorder
 from app.supervision.session import (
     TRIAL_SCENES,
+    SimSession,
     SourceSpec,
     TrialRequest,
     TrialRequestError,
@@ -47,7 +47,7 @@ log = logging.getLogger("clearfield.supervisor")
 
 
 
-class Supervisor(Reads, Pacing):
+class Supervisor(Pacing):
     """Owns the running trial, its workflow and the loop thread.
 
     Args:
@@ -156,7 +156,7 @@ class Supervisor(Reads, Pacing):
             live.wall_start, live.sim_start = time.perf_counter(), session.time_s
             self.slipped_s = 0.0
             self._live = live
-            if self.view is not None and session.kind == "sim":
+            if self.view is not None and isinstance(session, SimSession):
                 self.view.reset(session.trial)
             self._refresh_state()
         self._wake.set()
