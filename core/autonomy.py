@@ -202,6 +202,11 @@ class LoopConfig:
     control: ControlParams = ControlParams()  # the step law; the workspace comes from the
     # calibration
     registration: Registration = "online"
+    # Online: until the tool seen has confirmed or corrected the calibration, paths are
+    # followed this much higher. Unchecked, a lab's 10 mm / 5 deg pressed the tool 3.9-6.5 mm
+    # into the tissue on the first path in 3 of 10 seeds (top-left); 5 mm kept it to 1.5 mm
+    # there, and 10 mm cost 1.7 points removed in one trial (the first seconds sucked nothing).
+    unconfirmed_clearance_mm: float = 5.0
     track_every_s: float = 0.1  # the tool looked for in the stereo pair at most this often
     max_pair_skew_s: float = 0.02  # a frame and a measured_cp further apart are not paired
     min_track_confidence: float = 0.5
@@ -220,6 +225,9 @@ class LoopConfig:
         for name in ("frame_stall_s", "max_pose_age_s", "max_tick_gap_s", "veto_cooldown_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0 s, got {getattr(self, name)}")
+        if not self.unconfirmed_clearance_mm >= 0:
+            raise ValueError(f"unconfirmed_clearance_mm must be >= 0 mm, got "
+                             f"{self.unconfirmed_clearance_mm}")
         if self.rest_base_m is not None and len(self.rest_base_m) != 3:
             raise ValueError(f"rest_base_m must be (x, y, z) in m, got {self.rest_base_m!r}")
 
@@ -991,6 +999,13 @@ class AutonomyLoop:
             self._skip("no valid depth along the path", now)
             return None
         waypoints = apply(self.T_base_camera, points_mm / 1000.0)
+        if self.registration is not None and not self.registration.confirmed:
+            # Lifted with a calibration the tool has not yet confirmed (a lab's is 5-10 mm
+            # off): the path is followed that much higher, so that a wrong one cannot press
+            # the tool into the tissue; the tool seen along it confirms or corrects it, and
+            # the next path goes down (a correction mid-path holds this one).
+            up = -np.asarray(self.control_params.gravity_base, float)
+            waypoints = waypoints + up * (c.unconfirmed_clearance_mm / 1000.0)
         # Goals outside the workspace box (on the cavity's walls) are dropped like invalid
         # depth, so the rest of the path can still be executed; the controller checks again.
         low = np.asarray(self.control_params.workspace_min_m)

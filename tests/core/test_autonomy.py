@@ -19,14 +19,15 @@ FRAMES, _ = growing_stream(frames=150, front_px_per_frame=6)
 
 
 def make_loop(hook=auto_approve, mode="paper", realtime=False, stall_at=None, depth_mm=100.0,
-              arm=True, valve=None, **arm_kwargs):
+              arm=True, valve=None, registration="fixed", **arm_kwargs):
     clock = ManualClock(realtime)
     fake_arm = FakeArm(clock=clock.now_s, **arm_kwargs) if arm else None
     loop = AutonomyLoop(ScriptedCamera(clock, FRAMES, stall_at=stall_at), calibration(), clock,
                         arm=fake_arm, depth=FlatDepth(depth_mm), valve=valve or FakeValve(),
                         # A manual clock that calls itself real time: detected inline,
                         # as the steps come faster than any wall clock's.
-                        config=LoopConfig(mode=mode, detect_on_thread=False), hook=hook)
+                        config=LoopConfig(mode=mode, detect_on_thread=False,
+                                          registration=registration), hook=hook)
     return loop, clock, fake_arm
 
 
@@ -128,6 +129,22 @@ def test_a_valve_that_fails_keeps_the_arm_still():
     run(loop, clock, lambda lp: lp.fault is not None)
     assert "valve" in loop.fault and arm.servos == []
     assert [e.detail.get("ok") for e in loop.events if e.kind == "valve"] == [False]
+
+
+def test_an_unconfirmed_online_registration_lifts_the_path_higher():
+    """Until the tool seen confirms the calibration (here it never can: the scripted camera
+    has no right eye), every path is followed unconfirmed_clearance_mm higher: a lab's
+    wrong calibration cannot press the tool into the tissue."""
+    waypoints = {}
+    for registration in ("fixed", "online"):
+        loop, clock, arm = make_loop(hook=wait, registration=registration)
+        run(loop, clock, lambda lp: lp.phase is Phase.PROPOSED)
+        waypoints[registration] = loop.proposal.waypoints_base_m
+        assert (loop.registration is None) is (registration == "fixed")
+    lift = waypoints["online"] - waypoints["fixed"]
+    up = -np.asarray(loop.control_params.gravity_base)
+    np.testing.assert_allclose(lift, np.tile(up * LoopConfig().unconfirmed_clearance_mm / 1000,
+                                             (len(lift), 1)), atol=1e-9)
 
 
 def _steps(loop, clock, n: int) -> None:
