@@ -237,6 +237,15 @@ def test_the_supervisor_machine(monkeypatch):
     SupervisorMachine.TestCase("runTest").runTest()
 
 
+def wait_for_proposal(machine: SupervisorMachine, rounds: int = 20) -> None:
+    """Time passes (40 ticks a round) until a proposal waits for the surgeon."""
+    for _ in range(rounds):
+        machine.time_passes(40)
+        if machine.sup.current_proposal() is not None:
+            return
+    raise AssertionError(f"no proposal in {rounds * 40} ticks")
+
+
 def test_the_machine_reaches_an_execution_an_abort_and_a_refused_approval(monkeypatch):
     """Not vacuous: driven by hand, the same machine proposes, executes an approval that
     is recorded, aborts it, and with the store locked an approval neither records nor
@@ -244,22 +253,14 @@ def test_the_machine_reaches_an_execution_an_abort_and_a_refused_approval(monkey
     monkeypatch.setattr(supervisor_module, "STORE_TIMEOUT_S", 0.2)
     machine = SupervisorMachine()
     try:
-        for _ in range(20):
-            machine.time_passes(40)
-            if machine.sup.current_proposal() is not None:
-                break
-        assert machine.sup.current_proposal() is not None, "no proposal"
+        wait_for_proposal(machine)
         machine.approve()
         machine.time_passes(20)
         assert machine.live.session.loop.phase is Phase.EXECUTING and machine.arm.servos
         machine.abort()
         assert machine.live.session.loop.metrics.aborted
         machine.store_locked(True)
-        for _ in range(40):
-            machine.time_passes(40)
-            if machine.sup.current_proposal() is not None:
-                break
-        assert machine.sup.current_proposal() is not None, "no proposal after the abort"
+        wait_for_proposal(machine, 40)
         sent = len(machine.arm.servos)
         pid = machine.sup.current_proposal()["id"]
         machine.approve()  # the store is locked: not recorded, so nothing moves
@@ -277,10 +278,7 @@ def test_an_abort_while_the_tool_goes_to_rest_stops_it(monkeypatch):
     monkeypatch.setattr(supervisor_module, "STORE_TIMEOUT_S", 0.2)
     machine = SupervisorMachine()
     try:
-        for _ in range(20):
-            machine.time_passes(40)
-            if machine.sup.current_proposal() is not None:
-                break
+        wait_for_proposal(machine)
         machine.approve()
         loop = machine.live.session.loop
         for _ in range(400):
