@@ -3,7 +3,7 @@ supervised: the simulated cavity, a user's video, a dVRK over ROS) and a `Superv
 (what the web app asks of supervision: the `Supervisor` in this process, or
 `app.web.engine.EngineClient`, the same calls to it in an engine process of its own).
 Both implementations are held to `SupervisorPort` method by method
-(tests/app/test_ports.py); the web app types its dependency with it."""
+(tests/app/test_supervision_ports.py); the web app types its dependency with it."""
 
 from __future__ import annotations
 
