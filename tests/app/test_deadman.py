@@ -38,30 +38,28 @@ class Supervisor:
         return {"aborted": was, "proposal_id": "p1" if was else None}
 
 
-def watch(supervisor: Supervisor) -> DeadMan:
+def held(supervisor: Supervisor, why: str) -> DeadMan:
+    """A dead-man over `supervisor` with nobody answering, run until it has aborted (or 2 s
+    have passed: `why` fails the test); stopped, and returned for its record."""
     deadman = DeadMan(supervisor, Heartbeats(), limit_s=0.2, period_s=0.02)
     deadman.start()
+    try:
+        assert supervisor.aborted.wait(2.0), why
+        assert deadman._thread.is_alive()
+    finally:
+        deadman.stop()
     return deadman
 
 
 def test_an_unreadable_state_with_nobody_answering_still_aborts():
     supervisor = Supervisor(state_fails=True)
-    deadman = watch(supervisor)
-    try:
-        assert supervisor.aborted.wait(2.0), "the dead-man never asked for the abort"
-    finally:
-        deadman.stop()
+    deadman = held(supervisor, "the dead-man never asked for the abort")
     assert supervisor.aborts[0] == ACTOR and deadman.holds
 
 
 def test_an_abort_that_raises_is_asked_again_and_the_thread_lives_on():
     supervisor = Supervisor(abort_fails=3)
-    deadman = watch(supervisor)
-    try:
-        assert supervisor.aborted.wait(2.0), "the dead-man gave up after a failed abort"
-        assert deadman._thread.is_alive()
-    finally:
-        deadman.stop()
+    deadman = held(supervisor, "the dead-man gave up after a failed abort")
     assert supervisor.aborts == [ACTOR] * 4 and len(deadman.holds) == 1
 
 
@@ -86,9 +84,5 @@ def test_a_dashboard_that_answers_keeps_it_from_aborting():
 
 def test_the_tools_move_to_rest_is_held_too_with_nobody_answering():
     supervisor = Supervisor(resting=True)
-    deadman = watch(supervisor)
-    try:
-        assert supervisor.aborted.wait(2.0), "the dead-man let the rest move run unwatched"
-    finally:
-        deadman.stop()
+    held(supervisor, "the dead-man let the rest move run unwatched")
     assert supervisor.aborts == [ACTOR]
