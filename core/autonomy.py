@@ -46,7 +46,7 @@ from core.ports import (
     smooth_depth,
 )
 from core.registration import OnlineRegistration, RegistrationParams, correction
-from core.residual import residual_blood
+from core.residual import covered_blood, residual_blood
 from core.tooltrack import ToolTrackParams, locate_tool
 
 __all__ = ["MODES", "REGISTRATIONS", "RESUMABLE", "AutonomyLoop", "Decision", "ExecutionHook",
@@ -207,6 +207,14 @@ class LoopConfig:
     # into the tissue on the first path in 3 of 10 seeds (top-left); 5 mm kept it to 1.5 mm
     # there, and 10 mm cost 1.7 points removed in one trial (the first seconds sucked nothing).
     unconfirmed_clearance_mm: float = 5.0
+    # Online: the first proposal waits this long at most (from the first trajectory ready)
+    # for the resting tool to check the calibration (10 sightings, about 1 s): a lab's 10 mm
+    # / 5 deg put the first path 15 mm off at the tool, 10 mm more than the raise above
+    # covers, and it pressed 3.7 mm into the tissue (bottom-right, seed 5). Checked at one
+    # point the turn is still the calibration's: until the sightings also pin it down where
+    # the path goes (1-sigma under max_sigma_mm there), the path is followed higher by twice
+    # that 1-sigma, at most unconfirmed_clearance_mm.
+    registration_wait_s: float = 1.5
     track_every_s: float = 0.1  # the tool looked for in the stereo pair at most this often
     max_pair_skew_s: float = 0.02  # a frame and a measured_cp further apart are not paired
     min_track_confidence: float = 0.5
@@ -225,6 +233,9 @@ class LoopConfig:
         for name in ("frame_stall_s", "max_pose_age_s", "max_tick_gap_s", "veto_cooldown_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0 s, got {getattr(self, name)}")
+        if not self.registration_wait_s >= 0:
+            raise ValueError(f"registration_wait_s must be >= 0 s, got "
+                             f"{self.registration_wait_s}")
         if not self.unconfirmed_clearance_mm >= 0:
             raise ValueError(f"unconfirmed_clearance_mm must be >= 0 mm, got "
                              f"{self.unconfirmed_clearance_mm}")
@@ -374,6 +385,7 @@ class AutonomyLoop:
         self._last_skip: str | None = None
         self._descent_mm: np.ndarray | None = None  # closed loop, per input pixel
         self._passed: np.ndarray | None = None  # pixels the last executed path swept
+        self._check_from_s: float | None = None  # the first trajectory waited from here
 
     # -- reading the world ----------------------------------------------------------------
     @property
@@ -656,7 +668,8 @@ class AutonomyLoop:
 
     def _finish_execution(self, now: float) -> None:
         last = self.proposal.waypoints_base_m[-1]
-        self._passed = self._swept(self.proposal.trajectory_px)
+        swept = self._swept(self.proposal.trajectory_px)
+        self._passed = swept if self._passed is None else self._passed | swept
         self._end_execution(now)
         self._emit(LoopEventKind.EXECUTED, now, path_length_mm=self.metrics.path_length_mm)
         # The end point is the oldest blood, near the source: the tool rests there, just
@@ -922,7 +935,14 @@ class AutonomyLoop:
         if clean is None:
             clean = self.reference.small[(h, w)] = cv2.resize(
                 self.reference.image, (w, h), interpolation=cv2.INTER_AREA)
-        region = residual_blood(result.age, small, clean, hidden)
+        covered = covered_blood(result.age, small, clean, hidden)
+        # Learnt before the region is chosen, over every piece still covered: the largest
+        # piece can alternate between two pools, each path passing the one the next does
+        # not plan over, and a descent learnt on the largest alone then never grows (a
+        # bottom-left trial sucked nothing in its last 20 s that way, 2.2 mm above 1.3 mm
+        # of blood).
+        self._descend(covered, hidden)
+        region = residual_blood(result.age, small, clean, hidden, covered=covered)
         if region is None:
             return
         points = pick_points(result.age, region, self.pipeline_config.age)
@@ -931,7 +951,6 @@ class AutonomyLoop:
         path = plan_path(region, *points, self.pipeline_config.planner)
         if len(path) < 2:
             return
-        self._descend(region)
         self._propose(self.pipeline.to_input_pixels(path), frame, ignore, now)
 
     def _swept(self, trajectory_px: np.ndarray) -> np.ndarray:
@@ -942,19 +961,28 @@ class AutonomyLoop:
         cv2.polylines(swept, [points.reshape(-1, 1, 2)], False, 1, thickness=2 * radius_px)
         return swept > 0
 
-    def _descend(self, region_small: np.ndarray) -> None:
-        """Blood still lies where the tool already passed: go lower there next time."""
+    def _descend(self, covered_small: np.ndarray, hidden_small: np.ndarray) -> None:
+        """Blood still lies where the tool already passed: go lower there next time.
+
+        Only the passed pixels seen now are judged; those the instrument hides (it rests at
+        its path's end, its shaft often over the path) wait for a view of their own."""
         if self._passed is None or self.reference is None:
             return
         if self._descent_mm is None:
             self._descent_mm = np.zeros(self.camera.shape, np.float32)
-        region = cv2.resize(region_small.astype(np.uint8), self.camera.shape[::-1],
+        size = self.camera.shape[::-1]
+        covered = cv2.resize(covered_small.astype(np.uint8), size,
+                             interpolation=cv2.INTER_NEAREST) > 0
+        hidden = cv2.resize(hidden_small.astype(np.uint8), size,
                             interpolation=cv2.INTER_NEAREST) > 0
-        still = region & self._passed
+        judged = self._passed & ~hidden
+        still = covered & judged
         c = self.config
         self._descent_mm[still] = np.minimum(self._descent_mm[still] + c.descent_step_mm,
                                              c.max_descent_mm)
-        self._passed = None
+        self._passed = self._passed & ~judged
+        if not self._passed.any():
+            self._passed = None
 
     def _propose(self, trajectory_px: np.ndarray, frame: Frame, ignore: np.ndarray | None,
                  now: float) -> None:
@@ -963,6 +991,9 @@ class AutonomyLoop:
             return
         waypoints = np.zeros((0, 3))
         if not self.advisory:
+            if self._checking_registration(now):
+                self._skip("the resting tool is checking the calibration", now)
+                return
             waypoints = self._lift(trajectory_px, frame, ignore, now)
             if waypoints is None:
                 return
@@ -999,13 +1030,15 @@ class AutonomyLoop:
             self._skip("no valid depth along the path", now)
             return None
         waypoints = apply(self.T_base_camera, points_mm / 1000.0)
-        if self.registration is not None and not self.registration.confirmed:
-            # Lifted with a calibration the tool has not yet confirmed (a lab's is 5-10 mm
-            # off): the path is followed that much higher, so that a wrong one cannot press
-            # the tool into the tissue; the tool seen along it confirms or corrects it, and
-            # the next path goes down (a correction mid-path holds this one).
+        raise_mm = self._uncertainty_raise_mm(waypoints)
+        if raise_mm > 0:
+            # Lifted with a registration the tool has not yet confirmed where this path goes
+            # (a lab's is 5-10 mm off): the path is followed that much higher, so that a
+            # wrong one cannot press the tool into the tissue; the tool seen along it
+            # confirms or corrects it, and the next path goes down (a correction mid-path
+            # holds this one).
             up = -np.asarray(self.control_params.gravity_base, float)
-            waypoints = waypoints + up * (c.unconfirmed_clearance_mm / 1000.0)
+            waypoints = waypoints + up * (raise_mm / 1000.0)
         # Goals outside the workspace box (on the cavity's walls) are dropped like invalid
         # depth, so the rest of the path can still be executed; the controller checks again.
         low = np.asarray(self.control_params.workspace_min_m)
@@ -1015,6 +1048,27 @@ class AutonomyLoop:
             self._skip("fewer than 2 goals inside the workspace", now)
             return None
         return waypoints
+
+    def _checking_registration(self, now: float) -> bool:
+        """Online, before the first proposal: True while the resting tool has not yet
+        confirmed or corrected the calibration, for registration_wait_s at most."""
+        if self.registration is None or self.registration.confirmed or self.metrics.proposals:
+            return False
+        if self._check_from_s is None:
+            self._check_from_s = now
+        return now - self._check_from_s < self.config.registration_wait_s
+
+    def _uncertainty_raise_mm(self, waypoints_base_m: np.ndarray) -> float:
+        """How much higher a path lifted now is followed (LoopConfig.registration_wait_s)."""
+        registration, cap = self.registration, self.config.unconfirmed_clearance_mm
+        if registration is None:
+            return 0.0
+        if not registration.confirmed or registration.fit is None:
+            return cap
+        sigma_mm = registration.fit.sigma_mm(waypoints_base_m)
+        if sigma_mm <= registration.params.max_sigma_mm:
+            return 0.0
+        return min(cap, 2.0 * sigma_mm)
 
     def _skip(self, reason: str, now: float) -> None:
         """A ready trajectory that could not be proposed; recorded when the reason changes."""

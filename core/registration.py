@@ -55,7 +55,7 @@ class RegistrationParams:
     window: int = 300  # the newest pairs kept (at ~10 a second: the last half minute)
     min_pairs: int = 10  # fewer pairs than this: no estimate
     min_spacing_mm: float = 0.5  # a pair this close to the last kept one adds nothing
-    min_interval_s: float = 0.2  # ... unless this long has passed (a resting tool)
+    min_interval_s: float = 0.1  # ... unless this long has passed (a resting tool)
     # Well conditioned: the estimate's 1-sigma at the points the tool works at is below this.
     max_sigma_mm: float = 0.75
     # The first estimate replaces the calibration only when it moves the working points by

@@ -17,7 +17,7 @@ import numpy as np
 
 from core.region import largest_component
 
-__all__ = ["ResidualParams", "residual_blood"]
+__all__ = ["ResidualParams", "covered_blood", "residual_blood"]
 
 
 @dataclass(frozen=True)
@@ -28,10 +28,10 @@ class ResidualParams:
     min_pixels: int = 20  # like gamma_B: smaller leftovers are not worth a trajectory
 
 
-def residual_blood(age: np.ndarray, frame_bgr: np.ndarray, clean_bgr: np.ndarray,
-                   hidden: np.ndarray | None = None,
-                   params: ResidualParams = ResidualParams()) -> np.ndarray | None:
-    """The largest region of remembered blood that still looks covered.
+def covered_blood(age: np.ndarray, frame_bgr: np.ndarray, clean_bgr: np.ndarray,
+                  hidden: np.ndarray | None = None,
+                  params: ResidualParams = ResidualParams()) -> np.ndarray:
+    """Every pixel of remembered blood that still looks covered, in however many pieces.
 
     Args:
         age: int (h, w) age map C_t (frames each pixel was in the blood region).
@@ -41,7 +41,7 @@ def residual_blood(age: np.ndarray, frame_bgr: np.ndarray, clean_bgr: np.ndarray
         params: thresholds.
 
     Returns:
-        bool (h, w) region, or None when no region reaches `min_pixels`.
+        bool (h, w), specks under 3x3 pixels opened away.
     """
     if frame_bgr.shape != clean_bgr.shape or frame_bgr.shape[:2] != age.shape:
         raise ValueError(f"age {age.shape}, frame {frame_bgr.shape} and clean view "
@@ -52,7 +52,24 @@ def residual_blood(age: np.ndarray, frame_bgr: np.ndarray, clean_bgr: np.ndarray
     candidate = changed & (age > 0)
     if hidden is not None:
         candidate &= ~hidden
-    candidate = cv2.morphologyEx(candidate.astype(np.uint8), cv2.MORPH_OPEN,
-                                 np.ones((3, 3), np.uint8)).astype(bool)
-    region = largest_component(candidate)
+    return cv2.morphologyEx(candidate.astype(np.uint8), cv2.MORPH_OPEN,
+                            np.ones((3, 3), np.uint8)).astype(bool)
+
+
+def residual_blood(age: np.ndarray, frame_bgr: np.ndarray, clean_bgr: np.ndarray,
+                   hidden: np.ndarray | None = None,
+                   params: ResidualParams = ResidualParams(),
+                   covered: np.ndarray | None = None) -> np.ndarray | None:
+    """The largest region of remembered blood that still looks covered.
+
+    Args:
+        age, frame_bgr, clean_bgr, hidden, params: as covered_blood.
+        covered: covered_blood's answer for these, when the caller already has it.
+
+    Returns:
+        bool (h, w) region, or None when no region reaches `min_pixels`.
+    """
+    if covered is None:
+        covered = covered_blood(age, frame_bgr, clean_bgr, hidden, params)
+    region = largest_component(covered)
     return region if region.sum() >= params.min_pixels else None

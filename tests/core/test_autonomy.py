@@ -19,7 +19,7 @@ FRAMES, _ = growing_stream(frames=150, front_px_per_frame=6)
 
 
 def make_loop(hook=auto_approve, mode="paper", realtime=False, stall_at=None, depth_mm=100.0,
-              arm=True, valve=None, registration="fixed", **arm_kwargs):
+              arm=True, valve=None, registration="fixed", loop_kwargs=(), **arm_kwargs):
     clock = ManualClock(realtime)
     fake_arm = FakeArm(clock=clock.now_s, **arm_kwargs) if arm else None
     loop = AutonomyLoop(ScriptedCamera(clock, FRAMES, stall_at=stall_at), calibration(), clock,
@@ -27,7 +27,8 @@ def make_loop(hook=auto_approve, mode="paper", realtime=False, stall_at=None, de
                         # A manual clock that calls itself real time: detected inline,
                         # as the steps come faster than any wall clock's.
                         config=LoopConfig(mode=mode, detect_on_thread=False,
-                                          registration=registration), hook=hook)
+                                          registration=registration, **dict(loop_kwargs)),
+                        hook=hook)
     return loop, clock, fake_arm
 
 
@@ -137,7 +138,8 @@ def test_an_unconfirmed_online_registration_lifts_the_path_higher():
     wrong calibration cannot press the tool into the tissue."""
     waypoints = {}
     for registration in ("fixed", "online"):
-        loop, clock, arm = make_loop(hook=wait, registration=registration)
+        loop, clock, arm = make_loop(hook=wait, registration=registration,
+                                     loop_kwargs={"registration_wait_s": 0.0})
         run(loop, clock, lambda lp: lp.phase is Phase.PROPOSED)
         waypoints[registration] = loop.proposal.waypoints_base_m
         assert (loop.registration is None) is (registration == "fixed")
@@ -145,6 +147,23 @@ def test_an_unconfirmed_online_registration_lifts_the_path_higher():
     up = -np.asarray(loop.control_params.gravity_base)
     np.testing.assert_allclose(lift, np.tile(up * LoopConfig().unconfirmed_clearance_mm / 1000,
                                              (len(lift), 1)), atol=1e-9)
+
+
+def test_online_the_first_proposal_waits_for_the_resting_tool_then_goes_higher():
+    """The first trajectory waits registration_wait_s for the tool at rest to check the
+    calibration (it never can here: the scripted camera has no right eye), recorded once;
+    then it is proposed all the same, followed higher."""
+    fixed, _, _ = make_loop(hook=wait)
+    clock_f = fixed.clock
+    run(fixed, clock_f, lambda lp: lp.phase is Phase.PROPOSED)
+    loop, clock, arm = make_loop(hook=wait, registration="online")
+    run(loop, clock, lambda lp: lp.phase is Phase.PROPOSED)
+    waited = [e for e in loop.events if e.kind == "skipped"]
+    assert [e.detail["reason"] for e in waited] == ["the resting tool is checking the calibration"]
+    assert loop.proposal.created_s - waited[0].time_s == pytest.approx(
+        LoopConfig().registration_wait_s, abs=0.05)
+    assert loop.proposal.created_s > fixed.proposal.created_s + 1.0
+    assert arm.servos == []
 
 
 def _steps(loop, clock, n: int) -> None:
@@ -331,3 +350,27 @@ def test_bad_loop_configs():
         LoopConfig(mode="fast")
     with pytest.raises(ValueError, match="frame_stall_s"):
         LoopConfig(frame_stall_s=-1.0)
+
+
+def test_the_descent_is_learnt_where_passed_blood_is_seen_and_waits_where_the_tool_hides_it():
+    """Closed loop: blood still seen where the tool passed lowers the goals there by a step;
+    passed pixels the resting tool hides keep waiting for a view (its shaft often lies over
+    its own path), then are judged like the rest."""
+    loop, clock, arm = make_loop(mode="closed-loop", hook=wait)
+    run(loop, clock, lambda lp: lp.reference is not None)
+    h, w = loop.camera.shape
+    passed = np.zeros((h, w), bool)
+    passed[:, : w // 2] = True
+    loop._passed = passed.copy()
+    covered = np.ones((h, w), bool)  # blood seen everywhere...
+    hidden = np.zeros((h, w), bool)
+    hidden[:, : w // 4] = True  # ...but the tool hides the first quarter
+    loop._descend(covered, hidden)
+    step = LoopConfig().descent_step_mm
+    assert np.all(loop._descent_mm[:, w // 4: w // 2] == step)
+    assert not loop._descent_mm[:, : w // 4].any() and not loop._descent_mm[:, w // 2:].any()
+    assert loop._passed is not None and loop._passed[:, : w // 4].all()
+    loop._descend(covered, np.zeros((h, w), bool))  # the tool has moved away
+    assert np.all(loop._descent_mm[:, : w // 4] == step)
+    assert np.all(loop._descent_mm[:, w // 4: w // 2] == step)  # judged once per pass
+    assert loop._passed is None

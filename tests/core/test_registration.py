@@ -88,8 +88,8 @@ def test_online_estimate_is_accepted_once_conditioned_and_skips_redundant_pairs(
     reg = OnlineRegistration(prior)
     # A resting tool: the same point again and again adds a pair every min_interval_s.
     rest = np.array([0.0, 0.0, 0.095])
-    kept = [reg.add(rest, apply(T_TRUE, rest), 0.125 * k) for k in range(16)]  # 8 Hz, 2 s
-    assert kept == [True, False] * 8  # min_interval_s 0.2: every other
+    kept = [reg.add(rest, apply(T_TRUE, rest), 0.0625 * k) for k in range(16)]  # 16 Hz, 1 s
+    assert kept == [True, False] * 8  # min_interval_s 0.1: every other
     camera = _path_camera_m(60, rng)
     updates = []
     for i, (c, b) in enumerate(zip(_noisy(reg, camera, rng), apply(T_TRUE, camera),

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from core.residual import ResidualParams, residual_blood
+from core.residual import ResidualParams, covered_blood, residual_blood
 
 
 def views():
@@ -35,3 +35,16 @@ def test_shapes_must_agree():
     age, now, clean = views()
     with pytest.raises(ValueError, match="share"):
         residual_blood(age[:10], now, clean)
+
+
+def test_covered_blood_keeps_every_piece_and_the_region_is_its_largest():
+    """Two pools: covered_blood has both (the loop learns its descent over every piece the
+    tool passed), residual_blood the larger only (what the next path is planned over)."""
+    age, now, clean = views()
+    now[20:24, 4:8] = (20, 20, 110)  # a second, smaller pool where blood also flowed
+    age[18:26, 2:10] = 3
+    covered = covered_blood(age, now, clean)
+    assert covered[5:15, 5:20].all() and covered[20:24, 4:8].all()
+    assert covered.sum() == 10 * 15 + 4 * 4
+    region = residual_blood(age, now, clean, covered=covered)
+    assert region.sum() == 10 * 15 and not region[20:24, 4:8].any()
