@@ -71,6 +71,11 @@ class RegistrationParams:
     # the estimate (mm, Mahalanobis-free: a plain distance), so the older pairs are dropped.
     moved_mm: float = 3.0
     moved_pairs: int = 8
+    # ... and they span this long at least: a resting tool gives a pair every
+    # min_interval_s, and where the tracker errs by over 3 mm (blood on the tip) for 0.8 s,
+    # 8 pairs at one spot mistook it for a move (a no-error trial re-placed the scope 4.2 mm
+    # off); a real move stays.
+    moved_span_s: float = 1.4
     # After a move, the estimate in use is the prior, wider in where the scope is than in
     # how it is turned: an endoscope moved mid-trial turns little, and the few pairs a
     # resting tool gives cannot tell its turn (the ECM's measured_cp, where it is read, says
@@ -84,6 +89,8 @@ class RegistrationParams:
                      "hold_correction_mm", "moved_mm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not self.moved_span_s >= 0:
+            raise ValueError(f"moved_span_s must be >= 0 s, got {self.moved_span_s}")
         if self.min_pairs < 3 or self.window < self.min_pairs:
             raise ValueError(f"need 3 <= min_pairs <= window, got {self.min_pairs}, "
                              f"{self.window}")
@@ -440,10 +447,13 @@ class OnlineRegistration:
         if not self.confirmed or len(self._pairs) < p.moved_pairs + p.min_pairs:
             return False
         camera, base, _ = self._pairs.arrays()
-        newest = slice(len(camera) - p.moved_pairs, None)
-        off_mm = 1000.0 * np.linalg.norm(apply(self.T_base_camera, camera[newest])
-                                         - base[newest], axis=1)
-        return bool(np.all(off_mm > p.moved_mm))
+        off_mm = 1000.0 * np.linalg.norm(apply(self.T_base_camera, camera) - base, axis=1)
+        within = off_mm <= p.moved_mm
+        run = len(off_mm) - (int(np.nonzero(within)[0][-1]) + 1 if within.any() else 0)
+        if run < p.moved_pairs:
+            return False
+        times = self._pairs.time_s
+        return times[-1] - times[len(times) - run] >= p.moved_span_s - 1e-9
 
 
 class ScopeWatch:

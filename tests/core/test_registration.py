@@ -135,6 +135,32 @@ def test_the_estimate_follows_a_scope_that_moves():
     assert error_mm < 1.5
 
 
+def test_a_sighting_off_at_one_resting_spot_for_a_moment_is_not_a_scope_move():
+    """A resting tool the tracker sees 4 mm off for 0.8 s (blood on its tip): 8 pairs all
+    off, but over less than moved_span_s: the scope stays where it was. Off for 1.5 s it
+    counts as a move (a resting tool cannot tell the two apart for longer)."""
+    rng = np.random.default_rng(5)
+    reg = OnlineRegistration(T_TRUE)
+    camera = _path_camera_m(60, rng)
+    for i, c in enumerate(camera):
+        reg.add(c, apply(T_TRUE, c), 0.1 * i)
+        reg.update(0.1 * i)
+    assert reg.confirmed
+    rest = camera[-1]
+    off = rest + np.array([0.004, 0.0, 0.0])  # seen 4 mm off, the tool still
+    updates = []
+    for k in range(8):  # 0.8 s of pairs, about 10 a second
+        reg.add(off, apply(T_TRUE, rest), 6.0 + 0.11 * k)
+        updates.append(reg.update(6.0 + 0.11 * k, min_new=1))
+    assert not any(u is not None and u.scope_moved for u in updates)
+    assert np.array_equal(reg.T_base_camera, T_TRUE) or correction(
+        T_TRUE, reg.T_base_camera, apply(T_TRUE, camera))[0] < 1.0
+    for k in range(8, 15):  # on to 1.5 s
+        reg.add(off, apply(T_TRUE, rest), 6.0 + 0.11 * k)
+        updates.append(reg.update(6.0 + 0.11 * k, min_new=1))
+    assert any(u is not None and u.scope_moved for u in updates)
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.floats(0.0, 8.0), st.floats(0.0, 15.0), st.integers(0, 10_000))
 def test_property_the_fit_is_never_worse_than_the_prior_at_the_pairs(deg, mm, seed):
