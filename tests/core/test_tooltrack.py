@@ -70,14 +70,13 @@ def _project(camera: CameraModel, p: np.ndarray) -> np.ndarray:
 
 
 # (scene, how far off the prediction is, mm, found at least, median 3D error at most, mm).
-# The cavity (the trials' scene) is held to issue 20's goal: found in >= 95 % of the frames
-# where the tip is in view, median 3D error <= 1.5 mm, from a prediction as far off as a
-# lab's registration puts it. Beside dim-clamp's clamp, in poor light (exposure 0.55, 3
-# grey levels of noise), from what is left once the estimate has converged, it meets the
-# error goal (2026-12-18: 1.14 mm median) and falls short of the share found (34 of 42, 81 %:
-# where the suction shaft crosses the clamp's, the band found is sometimes the clamp's): the
-# share's bound there is what it must not fall below, not the goal.
-SCENES = [("cavity", (10.0, 20.0), 0.95, 1.5), ("dim-clamp", (0.0, 8.0), 0.75, 1.5)]
+# Both are held to issue 20's goal: found in >= 95 % of the frames where the tip is in view,
+# median 3D error <= 1.5 mm. The cavity (the trials' scene) from a prediction as far off as
+# a lab's registration puts it; beside dim-clamp's clamp, in poor light (exposure 0.55, 3
+# grey levels of noise), the suction shaft crossing the clamp's, from what is left once the
+# estimate has converged (2026-12-18: 41 of 42, 0.99 mm; 34 of 42 before the band search
+# counted metal beside a band against it, when the clamp's wider shaft won the search).
+SCENES = [("cavity", (10.0, 20.0), 0.95, 1.5), ("dim-clamp", (0.0, 8.0), 0.95, 1.5)]
 
 
 @pytest.mark.parametrize(("scene", "off_mm", "found_share", "median_mm"), SCENES)
