@@ -108,13 +108,19 @@ def test_online_estimate_is_accepted_once_conditioned_and_skips_redundant_pairs(
     assert set(updates[-1].as_dict()) >= {"rms_mm", "correction_mm", "correction_deg", "pairs"}
 
 
-def test_the_estimate_follows_a_scope_that_moves():
-    rng = np.random.default_rng(4)
+def _confirmed_along_a_path(rng: np.random.Generator):
+    """An exact prior and 6 s of exact sightings along a path: (registration, the path)."""
     reg = OnlineRegistration(T_TRUE)
     camera = _path_camera_m(60, rng)
     for i, c in enumerate(camera):
         reg.add(c, apply(T_TRUE, c), 0.1 * i)
         reg.update(0.1 * i)
+    return reg, camera
+
+
+def test_the_estimate_follows_a_scope_that_moves():
+    rng = np.random.default_rng(4)
+    reg, camera = _confirmed_along_a_path(rng)
     # An exact prior is confirmed, not replaced.
     assert reg.confirmed and not reg.estimated
     assert np.array_equal(reg.T_base_camera, T_TRUE)
@@ -139,12 +145,7 @@ def test_a_sighting_off_at_one_resting_spot_for_a_moment_is_not_a_scope_move():
     """A resting tool the tracker sees 4 mm off for 0.8 s (blood on its tip): 8 pairs all
     off, but over less than moved_span_s: the scope stays where it was. Off for 1.5 s it
     counts as a move (a resting tool cannot tell the two apart for longer)."""
-    rng = np.random.default_rng(5)
-    reg = OnlineRegistration(T_TRUE)
-    camera = _path_camera_m(60, rng)
-    for i, c in enumerate(camera):
-        reg.add(c, apply(T_TRUE, c), 0.1 * i)
-        reg.update(0.1 * i)
+    reg, camera = _confirmed_along_a_path(np.random.default_rng(5))
     assert reg.confirmed
     rest = camera[-1]
     off = rest + np.array([0.004, 0.0, 0.0])  # seen 4 mm off, the tool still
