@@ -384,7 +384,7 @@ class AutonomyLoop:
         self._last_see_s = 0.0  # how long the last step spent on its frame (wall clock)
         self._last_skip: str | None = None
         self._descent_mm: np.ndarray | None = None  # closed loop, per input pixel
-        self._passed: np.ndarray | None = None  # pixels the last executed path swept
+        self._passed: np.ndarray | None = None  # pixels executed paths swept, not yet judged
         self._check_from_s: float | None = None  # the first trajectory waited from here
 
     # -- reading the world ----------------------------------------------------------------
@@ -1059,7 +1059,9 @@ class AutonomyLoop:
         return now - self._check_from_s < self.config.registration_wait_s
 
     def _uncertainty_raise_mm(self, waypoints_base_m: np.ndarray) -> float:
-        """How much higher a path lifted now is followed (LoopConfig.registration_wait_s)."""
+        """How much higher a path lifted now is followed, mm: unconfirmed_clearance_mm until
+        the tool confirms the registration, then twice its 1-sigma at these goals where that
+        is over max_sigma_mm (capped the same; LoopConfig.registration_wait_s says why)."""
         registration, cap = self.registration, self.config.unconfirmed_clearance_mm
         if registration is None:
             return 0.0
