@@ -315,13 +315,14 @@ def _best_line(pts: np.ndarray, tip0: np.ndarray, axis0: np.ndarray, width0: flo
     index = (np.arange(len(angles))[None, :] * n_bins + bins)[inside]
     hist = np.bincount(index, minlength=len(angles) * n_bins).reshape(len(angles), n_bins)
     band = max(1, int(round(width0)))
-    counts = cv2.boxFilter(hist.astype(np.float32), -1, (band, 1), normalize=False,
+    hist = hist.astype(np.float32)
+    counts = cv2.boxFilter(hist, -1, (band, 1), normalize=False,
                            borderType=cv2.BORDER_CONSTANT)
     # A shaft's band has tissue on both sides: metal in the flanks beside it (half a width
     # each) counts against it, so a wider instrument at the fan's edge (a clamp's shaft,
     # where the suction tool crosses it) does not win on its mass alone.
     flank = max(2, band // 2)
-    wide = cv2.boxFilter(hist.astype(np.float32), -1, (band + 2 * flank, 1), normalize=False,
+    wide = cv2.boxFilter(hist, -1, (band + 2 * flank, 1), normalize=False,
                          borderType=cv2.BORDER_CONSTANT)  # as wide on each side: one centre
     score = counts - (wide - counts)
     offsets = np.arange(n_bins) + 0.5 - search_px - width0  # each bin's middle, across

@@ -153,9 +153,8 @@ def test_online_the_first_proposal_waits_for_the_resting_tool_then_goes_higher()
     """The first trajectory waits registration_wait_s for the tool at rest to check the
     calibration (it never can here: the scripted camera has no right eye), recorded once;
     then it is proposed all the same, followed higher."""
-    fixed, _, _ = make_loop(hook=wait)
-    clock_f = fixed.clock
-    run(fixed, clock_f, lambda lp: lp.phase is Phase.PROPOSED)
+    fixed, fixed_clock, _ = make_loop(hook=wait)
+    run(fixed, fixed_clock, lambda lp: lp.phase is Phase.PROPOSED)
     loop, clock, arm = make_loop(hook=wait, registration="online")
     run(loop, clock, lambda lp: lp.phase is Phase.PROPOSED)
     waited = [e for e in loop.events if e.kind == "skipped"]
