@@ -221,8 +221,18 @@ def cmd_bench_suction(args: argparse.Namespace) -> int:
 
     modes = ["paper", "closed-loop"] if args.mode == "both" else [args.mode]
     error_deg, error_mm = _calibration_error(args.calibration_error)
-    base = dataclasses.replace(BENCH_CONFIG, depth=args.depth, calibration_error_deg=error_deg,
-                               calibration_error_mm=error_mm,
+    width, height = _size("--camera", args.camera) if args.camera else (BENCH_CONFIG.width,
+                                                                         BENCH_CONFIG.height)
+    depth_size = _size("--depth-at", args.depth_at) if args.depth_at else None
+    if depth_size and (depth_size[0] > width or depth_size[1] > height):
+        raise InputError(f"--depth-at {args.depth_at} is larger than the camera's "
+                         f"{width}x{height}")
+    if not args.arm_lag >= 0:
+        raise InputError(f"--arm-lag must be >= 0 s, got {args.arm_lag}")
+    base = dataclasses.replace(BENCH_CONFIG, scene=args.scene, depth=args.depth,
+                               calibration_error_deg=error_deg, calibration_error_mm=error_mm,
+                               width=width, height=height, depth_size=depth_size,
+                               arm_lag_s=args.arm_lag,
                                loop=dataclasses.replace(BENCH_CONFIG.loop,
                                                         registration=args.registration))
     with Progress("bench suction", args.trials * len(modes) * len(INJECTIONS),
@@ -230,10 +240,11 @@ def cmd_bench_suction(args: argparse.Namespace) -> int:
         result = run_suction_benchmark(args.trials, modes, base=base,
                                        on_trial=lambda *_: bar.advance(),
                                        workers=_workers(args.workers))
-    print(f"Suction trials in the simulated cavity, {args.trials} a point and mode, depth "
-          f"{args.depth}, calibration error {error_deg:g} deg / {error_mm:g} mm, registration "
-          f"{args.registration}, mean +- sd "
-          f"({result['seconds']:.0f} s)")
+    matched = f" matched at {depth_size[0]}x{depth_size[1]}" if depth_size else ""
+    print(f"Suction trials in {args.scene}, {args.trials} a point and mode, camera "
+          f"{width}x{height}, depth {args.depth}{matched}, arm lag {args.arm_lag:g} s, "
+          f"calibration error {error_deg:g} deg / {error_mm:g} mm, registration "
+          f"{args.registration}, mean +- sd ({result['seconds']:.0f} s)")
     print(table(result["rows"]))
     if args.json:
         print(json.dumps({"trials": args.trials, "rows": result["rows"]}))
@@ -278,6 +289,18 @@ def _workers(workers: int | None) -> int | None:
     return workers
 
 
+def _size(option: str, text: str) -> tuple[int, int]:
+    """'WxH' -> (width, height) in px, each at least 16."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"{option} takes WIDTHxHEIGHT in px (for example 640x480), got "
+                         f"{text!r}") from None
+    if width < 16 or height < 16:
+        raise InputError(f"{option} must be at least 16x16 px, got {text!r}")
+    return width, height
+
+
 def _calibration_error(text: str) -> tuple[float, float]:
     """'DEG,MM' -> (deg, mm), both >= 0."""
     try:
@@ -291,6 +314,7 @@ def _calibration_error(text: str) -> tuple[float, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from app.supervision.session import TRIAL_SCENES
     from core.autonomy import REGISTRATIONS
     from sim.clips import CLIP_NAMES
     from sim.world import DEPTH_SOURCES
@@ -384,9 +408,22 @@ def build_parser() -> argparse.ArgumentParser:
     bench_detect.add_argument("--json", action="store_true", help="end with one JSON line")
     bench_detect.set_defaults(func=cmd_bench_detect)
     bench_suction = bench_commands.add_parser(
-        "suction", help="autonomous suction trials at the cavity's four injection points "
+        "suction", help="autonomous suction trials at a cavity's four injection points "
         "(the paper's Table I)")
     bench_suction.add_argument("--trials", type=int, default=10, help="trials a point and mode")
+    bench_suction.add_argument("--scene", choices=TRIAL_SCENES, default="cavity",
+                               help="ClearField's bowl (default) or the paper's phantom from its "
+                               "text (paper-phantom; docs/simulator.md)")
+    bench_suction.add_argument("--camera", metavar="WxH", help="the endoscope's image size "
+                               "(default 320x240; the paper's 1920x1080). Detection runs on "
+                               "the 160 px grid whatever the size")
+    bench_suction.add_argument("--depth-at", metavar="WxH", help="match stereo at this size, "
+                               "the pair resized to it (the paper's 640x480); default: the "
+                               "camera's")
+    bench_suction.add_argument("--arm-lag", type=float, default=0.0, metavar="S",
+                               help="the arm's joints trail the setpoint by this first-order "
+                               "lag, s (default 0: kinematic; the paper does not give its "
+                               "arm's)")
     bench_suction.add_argument("--mode", choices=("paper", "closed-loop", "both"),
                                default="paper",
                                help="the paper's single trajectory (default), ClearField's "

@@ -27,6 +27,7 @@ loco   - the observation model trained with the real clips' composites and their
          without flowing blood, one model per clip left out, scored on it (skipped
          without the clips).
 suction_diagnosis - paper-mode trials with one change at a time (not part of all).
+phantom - the paper-phantom scene's chosen values, one changed at a time (not part of all).
 Results also go to bench-out/<name>.json.
 """
 
@@ -43,6 +44,7 @@ from bench import (
     faults,
     flow_epe,
     loco,
+    phantom,
     real,
     serve,
     sim,
@@ -61,7 +63,7 @@ def main() -> int:
     parser.add_argument("which", nargs="?", default="all",
                         choices=("speed", "sim", "detect", "ablation", "flow_epe", "suction",
                                  "serve", "faults", "soak", "sweep", "real", "loco",
-                                 "suction_diagnosis",
+                                 "suction_diagnosis", "phantom",
                                  "all"))
     parser.add_argument("--out", type=Path, default=Path("bench-out"))
     args = parser.parse_args()
@@ -75,9 +77,10 @@ def main() -> int:
             results = module.run(args.out)
             (args.out / f"{name}.json").write_text(json.dumps(results, indent=1))
             print()
-    if args.which == "suction_diagnosis":
-        results = suction_diagnosis.run(args.out)
-        (args.out / "suction_diagnosis.json").write_text(json.dumps(results, indent=1))
+    for name, module in (("suction_diagnosis", suction_diagnosis), ("phantom", phantom)):
+        if args.which == name:
+            results = module.run(args.out)
+            (args.out / f"{name}.json").write_text(json.dumps(results, indent=1))
     return 0
 
 

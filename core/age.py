@@ -44,11 +44,18 @@ def pick_points(counts: np.ndarray, region: np.ndarray,
     """Start (newest) and end (oldest) pixels of the eroded region, Algorithm 1 lines 15-16.
 
     Ties are broken deterministically, in ways that serve the suction path: among
-    the oldest (newest) pixels the end (start) point is the one deepest inside the
-    region (largest distance to its boundary), the middle of the source blob (of
-    the stream's front); among equally deep newest pixels the start point is the
-    one farthest from the end point, so the path sweeps the whole new stream.
-    Remaining ties go to the first pixel in raster order.
+    the oldest pixels the end point is the middle of the source blob, the one
+    deepest inside the oldest pixels themselves (then inside the region); among the
+    newest the start point is the one deepest inside the region, the middle of the
+    stream's front, and among those equally deep the one farthest from the end
+    point, so the path sweeps the whole new stream. Remaining ties go to the first
+    pixel in raster order.
+
+    The end point is the blob's own middle, not the oldest pixel deepest in the
+    region: the first blob seen is often a patch of 200 working pixels at once, and
+    the region is widest downstream of it, so that rule put the end on the blob's
+    downstream edge, 5.5-6.9 mm from the simulated source in every paper-mode
+    trial (issue 23).
 
     Args:
         counts: int (h, w) age map C_t.
@@ -75,7 +82,11 @@ def pick_points(counts: np.ndarray, region: np.ndarray,
     depth = cv2.distanceTransform(eroded, cv2.DIST_L2, 3)[rows, cols]
 
     oldest = np.flatnonzero(ages == ages.max())
-    e = oldest[int(np.argmax(depth[oldest]))]
+    blob = np.zeros_like(eroded)
+    blob[rows[oldest], cols[oldest]] = 1
+    blob_depth = cv2.distanceTransform(blob, cv2.DIST_L2, 3)[rows[oldest], cols[oldest]]
+    middle = oldest[blob_depth == blob_depth.max()]
+    e = middle[int(np.argmax(depth[middle]))]
     end = (int(rows[e]), int(cols[e]))
 
     newest = np.flatnonzero(ages == ages.min())

@@ -178,6 +178,9 @@ class StereoDepth(DepthSource):
         min_depth_mm, max_depth_mm: the depths the scene can have, mm.
         block_size: SGBM's matching window, px (odd).
         smooth_px: the scale on which the loop smooths it (SGBM's depth is noisy).
+        work_size: (width, height) to match at, the pair resized to it first and the depth
+            map resized back (the paper's PSMNet matched 1920x1080 pairs at 640x480, Sec.
+            V-B); None: the camera's own size.
 
     Returns raw SGBM depth: NaN where unmatched, and in the left margin that the right
     camera cannot see.
@@ -187,7 +190,7 @@ class StereoDepth(DepthSource):
 
     def __init__(self, camera: CameraModel, baseline_mm: float, min_depth_mm: float = 20.0,
                  max_depth_mm: float = 200.0, block_size: int = 9,
-                 smooth_px: float = 8.0) -> None:
+                 smooth_px: float = 8.0, work_size: tuple[int, int] | None = None) -> None:
         if not (math.isfinite(baseline_mm) and baseline_mm > 0):
             raise ValueError(f"baseline_mm must be a finite length > 0, got {baseline_mm}")
         if not 0 < min_depth_mm < max_depth_mm:
@@ -195,7 +198,18 @@ class StereoDepth(DepthSource):
                              f"{max_depth_mm}")
         self.camera, self.baseline_mm, self.block_size = camera, baseline_mm, block_size
         self.min_depth_mm, self.max_depth_mm, self.smooth_px = min_depth_mm, max_depth_mm, smooth_px
-        fb = camera.K[0, 0] * baseline_mm
+        self.matcher_camera = camera
+        if work_size is not None and tuple(work_size) != (camera.width, camera.height):
+            width, height = (int(v) for v in work_size)
+            if width < 16 or height < 16 or width > camera.width or height > camera.height:
+                raise ValueError(f"work_size must be at least 16x16 px and at most the "
+                                 f"camera's {camera.width}x{camera.height}, got {work_size}")
+            sx, sy = width / camera.width, height / camera.height
+            K = np.array(camera.K, float)
+            K[0, 0], K[0, 1], K[1, 1] = K[0, 0] * sx, K[0, 1] * sx, K[1, 1] * sy
+            K[0, 2], K[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
+            self.matcher_camera = CameraModel(K, width, height)
+        fb = self.matcher_camera.K[0, 0] * baseline_mm
         self.min_disparity = max(0, int(math.floor(fb / max_depth_mm)) - 1)
         span = math.ceil(fb / min_depth_mm) + 1 - self.min_disparity
         self.num_disparities = max(16, 16 * math.ceil(span / 16))
@@ -205,9 +219,17 @@ class StereoDepth(DepthSource):
         if right is None:
             raise ValueError("stereo depth needs the right eye: this frame source is mono "
                              "(give a right camera or video, or use another depth source)")
-        depth = stereo_depth(frame.image, right, self.camera, self.baseline_mm,
+        left, work = frame.image, self.matcher_camera
+        if work is not self.camera:
+            size = (work.width, work.height)
+            left = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
+            right = cv2.resize(right, size, interpolation=cv2.INTER_AREA)
+        depth = stereo_depth(left, right, work, self.baseline_mm,
                              num_disparities=self.num_disparities, block_size=self.block_size,
                              min_disparity=self.min_disparity, full_dp=True)
+        if work is not self.camera:  # nearest: no depth between a surface and a NaN
+            depth = cv2.resize(depth, (self.camera.width, self.camera.height),
+                               interpolation=cv2.INTER_NEAREST)
         depth[~((depth >= self.min_depth_mm) & (depth <= self.max_depth_mm))] = np.nan
         return depth
 

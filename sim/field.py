@@ -66,7 +66,8 @@ class SurgicalField:
         seed: seeds the terrain's roughness, the textures, flicker and sensor noise.
         width, height: image size.
         fps: camera frame rate.
-        fluid_params: the fluid's constants; the scene's cell size is always used.
+        fluid_params: the fluid's constants (default: the scene's liquid); the scene's cell
+            size is always used.
         injection_ml, injection_rate_ml_s: override the injection point's volume and rate.
     """
 
@@ -82,7 +83,7 @@ class SurgicalField:
         self.fps = fps
         self.terrain_mm = build_terrain(self.scene, seed)
         cell = self.scene.cell_mm
-        params = fluid_params or FluidParams()
+        params = fluid_params or self.scene.liquid or FluidParams()
         params = dataclasses.replace(params, cell_mm=cell)
         source = Source(cell=(int(inj.xy_mm[1] / cell), int(inj.xy_mm[0] / cell)),
                         rate_ml_s=inj.rate_ml_s if injection_rate_ml_s is None

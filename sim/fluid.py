@@ -62,6 +62,12 @@ class FluidParams:
         viscosity_mm2_s: Kinematic viscosity (mm^2/s) for the laminar film drag
             ``3 nu / depth^2`` (depths floored at 1e-3 mm). Blood (3.5 mPa s / 1.06 g/mL)
             is ~3.3; the paper's dyed water 1.0; 0 turns it off.
+        front_mm: How high a liquid's edge must stand over dry ground before it wets it (mm):
+            a puddle's thickness ``2 l_c sin(theta / 2)``, ``l_c = sqrt(gamma / (rho g))``
+            the capillary length and theta the contact angle (de Gennes, Brochard-Wyart and
+            Quere, "Capillarity and Wetting Phenomena", 2004, ch. 2). Blood on wet tissue
+            wets it: 0, no pinning (the default). Dry ground: depth under ``dry_mm``.
+        dry_mm: Depth under which a cell counts as dry for ``front_mm`` (mm).
     """
 
     cell_mm: float = 1.0
@@ -70,6 +76,8 @@ class FluidParams:
     damping_per_s: float = 5.0
     max_dt_s: float = _DEFAULT_MAX_DT_S
     viscosity_mm2_s: float = 3.3
+    front_mm: float = 0.0
+    dry_mm: float = 0.01
 
     def __post_init__(self) -> None:
         for name in ("cell_mm", "gravity_mm_s2", "max_dt_s", "pipe_length_mm"):
@@ -77,6 +85,8 @@ class FluidParams:
                 _finite(f"FluidParams.{name}", getattr(self, name), positive=True)
         _finite("FluidParams.damping_per_s", self.damping_per_s)
         _finite("FluidParams.viscosity_mm2_s", self.viscosity_mm2_s)
+        _finite("FluidParams.front_mm", self.front_mm)
+        _finite("FluidParams.dry_mm", self.dry_mm)
 
     @property
     def pipe_mm(self) -> float:
@@ -331,11 +341,18 @@ class FluidSim:
         np.add(self._terrain.reshape(-1), flat_d, out=h)
         np.minimum(flat_d, prm.cell_mm, out=gain)  # pipe cross-section cell * min(depth, cell)
         gain *= dt * self._accel_per_mm  # dt * g * A / l: mm^3/s gained per mm of head
+        pinned = prm.front_mm > 0.0
+        if pinned:
+            dry = flat_d < prm.dry_mm
+            terrain = self._terrain.reshape(-1)
         for off, fwd, back in ((w, down, up), (1, right, left)):
             dh, t = drop[: n - off], tmp[: n - off]
             np.subtract(h[:-off], h[off:], out=dh)  # > 0 where a cell stands above its neighbour
             fwd[:-off] += np.multiply(gain[:-off], dh, out=t)
             back[off:] -= np.multiply(gain[off:], dh, out=t)
+            if pinned:  # no pipe into dry ground from an edge lower than front_mm over it
+                fwd[:-off][dry[off:] & (h[:-off] - terrain[off:] < prm.front_mm)] = 0.0
+                back[off:][dry[:-off] & (h[off:] - terrain[:-off] < prm.front_mm)] = 0.0
         right[w - 1 :: w] = 0.0  # walls: no pipe across the left/right border
         left[::w] = 0.0
         np.maximum(f, 0.0, out=f)

@@ -3,7 +3,9 @@
 A scene is a height field of tissue (mm, z up against gravity) over a rectangle of the
 cavity floor, with named injection points where a ruptured vessel (or the paper's syringe)
 releases blood, and the look of the view (light, stains, instruments). `cavity` is the
-paper's suction phantom (Sec. IV-D, Fig. 7); the six detection scenes echo its Fig. 4.
+paper's suction phantom as ClearField first built it (a bowl), `paper-phantom` the phantom
+as the paper's text describes it (Sec. V-B, Fig. 4: docs/simulator.md, "The paper's
+phantom", gives every parameter's source); the six detection scenes echo its Fig. 3.
 
 Coordinates: a terrain is sampled on cells (row, col) of `cell_mm`; world x runs along
 columns, y along rows, both in mm from the top-left corner of the field.
@@ -17,9 +19,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.appearance import band_noise
+from sim.fluid import FluidParams
 
-__all__ = ["DETECTION_SCENES", "SCENES", "Injection", "Instrument", "Lighting", "Scene",
-           "build_terrain", "get_scene"]
+__all__ = ["DETECTION_SCENES", "SCENES", "Injection", "Instrument", "Lighting", "PhantomShape",
+           "Scene", "build_terrain", "get_scene", "paper_phantom"]
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,8 @@ class Scene:
     # The blood's hue: 0 the simulator's own, towards +1 bright (oxygenated, arterial),
     # towards -1 dark (venous); it scales the red channel's absorption and scatter.
     blood_tone: float = 0.0
+    # The liquid (its cell size is the scene's); None: blood's, sim.fluid.FluidParams().
+    liquid: FluidParams | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -154,6 +159,63 @@ def _dim(x, y, rng):
         + _walls(x, y, (120, 90))
 
 
+# The paper's phantom (Sec. V-B, "Automated Suction in Cavity"). Its Fig. 4 is not in the
+# text ClearField has, so neither its shape nor its arrows are read from it. Every value's
+# source, and each chosen value's measured effect: docs/simulator.md, "The paper's phantom".
+@dataclass(frozen=True)
+class PhantomShape:
+    """The silicone mold's cavity: a floor inside a rim, tilted down to the bottom-left."""
+
+    floor_mm: tuple[float, float, float, float] = (14.0, 12.0, 106.0, 78.0)  # x0, y0, x1, y1
+    rim_mm: float = 12.0  # the mold's rim above the floor's lowest corner (chosen)
+    wall_run_mm: float = 9.0  # the wall's horizontal run, rounded like a cast (chosen)
+    # "slightly lower with respect to gravity than the rest of the cavity" (Sec. V-B): the
+    # bottom-left corner lowest; how much is not stated: the top-right corner of the floor
+    # lies tilt_mm above it, the other two half that (chosen).
+    tilt_mm: float = 3.0
+    inlet_mm: float = 8.0  # the tubing's end, this far in from each floor corner (chosen)
+
+
+# "water with red coloring dye is drained into the cavity" (Sec. V-B): water at 20 C.
+WATER = FluidParams(viscosity_mm2_s=1.0)
+# Water does not wet silicone: its edge stands a puddle's thickness 2 l_c sin(theta / 2) high
+# before it advances over dry silicone (l_c = 2.7 mm, water's capillary length; theta =
+# 110 deg, its advancing contact angle on PDMS): 4.4 mm. Pinned cell by cell on the 0.75 mm
+# grid, the edge advances as a staircase, unlike a puddle's smooth rim, so the shipped
+# phantom leaves it out; `python -m bench phantom` measures what it would change.
+WATER_ON_SILICONE = FluidParams(viscosity_mm2_s=1.0, front_mm=4.4)
+
+
+def _phantom_terrain(shape: PhantomShape):
+    x0, y0, x1, y1 = shape.floor_mm
+
+    def terrain(x, y, rng):
+        # The floor: a plane, 0 at its bottom-left corner (x0, y1), tilt_mm at the top-right.
+        u = np.clip((x - x0) / (x1 - x0), 0.0, 1.0)
+        v = np.clip((y1 - y) / (y1 - y0), 0.0, 1.0)
+        floor = 0.5 * shape.tilt_mm * (u + v)
+        # The wall: from the floor's edge up to the rim over wall_run_mm, smoothstep-rounded.
+        out = np.hypot(np.maximum(np.maximum(x0 - x, x - x1), 0.0),
+                       np.maximum(np.maximum(y0 - y, y - y1), 0.0))
+        t = np.clip(out / shape.wall_run_mm, 0.0, 1.0)
+        return floor + shape.rim_mm * t * t * (3.0 - 2.0 * t)
+
+    return terrain
+
+
+def paper_phantom(shape: PhantomShape = PhantomShape(), name: str = "paper-phantom") -> Scene:
+    """The paper's suction phantom as its text describes it (docs/simulator.md)."""
+    x0, y0, x1, y1 = shape.floor_mm
+    d = shape.inlet_mm
+    inlets = {"top-left": (x0 + d, y0 + d), "top-right": (x1 - d, y0 + d),
+              "bottom-left": (x0 + d, y1 - d), "bottom-right": (x1 - d, y1 - d)}
+    return Scene(name, "the paper's phantom from its text: a silicone mold's cavity, its floor "
+                 "tilted slightly down to the bottom-left, dyed water fed by tubing at four "
+                 "points", _phantom_terrain(shape),
+                 {point: Injection(xy) for point, xy in inlets.items()},
+                 stains=(0, 0), liquid=WATER)
+
+
 _CORNERS = {"top-left": (22.0, 18.0), "top-right": (98.0, 18.0),
             "bottom-left": (22.0, 72.0), "bottom-right": (98.0, 72.0)}
 
@@ -175,6 +237,7 @@ SCENES: dict[str, Scene] = {s.name: s for s in (
           lighting=Lighting(exposure=0.55, falloff=0.9, noise_sigma=3.0),
           instruments=(Instrument(((110.0, 100.0, 62.0, 42.0, 5.5), (62.0, 42.0, 50.0, 22.0, 2.2),
                                    (62.0, 42.0, 44.0, 30.0, 2.2))),)),
+    paper_phantom(),
 )}
 
 DETECTION_SCENES: tuple[str, ...] = ("channel", "slope-pool", "branching", "shallow-spread",

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from core import PipelineConfig
 from core.autonomy import (
@@ -26,11 +27,77 @@ from core.autonomy import (
 from core.geometry import invert
 from core.registration import correction
 from sim.field import SurgicalField
+from sim.render import View
 from sim.world import DEPTH_SOURCES, TICK_S, DepthName, SimWorld
 
-__all__ = ["Decision", "Proposal", "Trial", "TrialConfig", "TrialMetrics", "auto_approve"]
+__all__ = ["Decision", "Proposal", "Trial", "TrialConfig", "TrialMetrics", "auto_approve",
+           "project_world_mm", "source_error", "source_world_mm", "tissue_world_mm"]
 
 REGISTRATION_WITHIN_MM = 1.5  # issue 20: the estimate this close within 10 s of executing
+
+
+# -- the true bleeding source, against the planner's estimate (issue 23) -------------------
+def _bilinear(grid: np.ndarray, rows: ArrayLike, cols: ArrayLike) -> NDArray[np.float64]:
+    """`grid` at fractional (rows, cols), bilinear, its border replicated (as sim.render's
+    cv2.remap samples the terrain and the depth)."""
+    h, w = grid.shape  # at least 2 x 2: a terrain, an image
+    r = np.clip(np.asarray(rows, float), 0.0, h - 1.0)
+    c = np.clip(np.asarray(cols, float), 0.0, w - 1.0)
+    r0 = np.clip(np.floor(r).astype(int), 0, h - 2)
+    c0 = np.clip(np.floor(c).astype(int), 0, w - 2)
+    r1, c1 = r0 + 1, c0 + 1
+    fr, fc = r - r0, c - c0
+    top = grid[r0, c0] * (1 - fc) + grid[r0, c1] * fc
+    bottom = grid[r1, c0] * (1 - fc) + grid[r1, c1] * fc
+    return np.asarray(top * (1 - fr) + bottom * fr, float)
+
+
+def source_world_mm(field: SurgicalField) -> NDArray[np.float64]:
+    """The field's injection point on the tissue: float64 (3,) world mm, its (x, y) the
+    scene's `Injection.xy_mm` and z = -(the terrain's height there) (world z points down)."""
+    x, y = field.scene.injection(field.injection_name).xy_mm
+    cell = field.scene.cell_mm
+    height = _bilinear(field.terrain_mm, np.array(y / cell - 0.5), np.array(x / cell - 0.5))
+    return np.array([x, y, -float(height)], float)
+
+
+def project_world_mm(view: View, points_mm: ArrayLike) -> NDArray[np.float64]:
+    """World points (N, 3) or (3,), mm, as the view's pinhole camera sees them: float64
+    (N, 2) or (2,) (row, col) image pixels (pixel centres at integers, as the renderer's)."""
+    points = np.asarray(points_mm, float)
+    k, centre = view.camera.intrinsics, np.asarray(view.camera.position_mm, float)
+    rel = points.reshape(-1, 3) - centre  # the scope looks straight down: no rotation
+    out = np.stack([k.cy + k.fy * rel[:, 1] / rel[:, 2], k.cx + k.fx * rel[:, 0] / rel[:, 2]],
+                   axis=-1)
+    return np.asarray(out.reshape(points.shape[:-1] + (2,)), np.float64)
+
+
+def tissue_world_mm(view: View, pixels_rc: ArrayLike) -> NDArray[np.float64]:
+    """Where the rays of image pixels (N, 2) or (2,) (row, col), fractional allowed, meet
+    the tissue: float64 (N, 3) or (3,) world mm, lifted with the simulator's exact depth
+    (the view's ray cast of the terrain; blood on it is not counted)."""
+    pixels = np.asarray(pixels_rc, float)
+    rc = pixels.reshape(-1, 2)
+    k, centre = view.camera.intrinsics, np.asarray(view.camera.position_mm, float)
+    depth = _bilinear(view.depth_mm, rc[:, 0], rc[:, 1])
+    rays = np.stack([(rc[:, 1] - k.cx) / k.fx, (rc[:, 0] - k.cy) / k.fy, np.ones(len(rc))],
+                    axis=-1)
+    return np.asarray((centre + depth[:, None] * rays).reshape(pixels.shape[:-1] + (3,)),
+                      np.float64)
+
+
+def source_error(field: SurgicalField, end_rc: ArrayLike, view: View | None = None
+                 ) -> tuple[float, float]:
+    """How far an image point (row, col px; a path's end point) lies from the field's true
+    bleeding source: (px in the image, mm at the tissue), the point lifted with the exact
+    depth against the injection point on the terrain. `view`: the camera that took the
+    image (default: the field's scope as it is now)."""
+    view = field.endoscope.left if view is None else view
+    end = np.asarray(end_rc, float).reshape(2)
+    source = source_world_mm(field)
+    px = float(np.linalg.norm(end - project_world_mm(view, source)))
+    mm = float(np.linalg.norm(tissue_world_mm(view, end) - source))
+    return px, mm
 
 
 @dataclass(frozen=True)
@@ -52,6 +119,9 @@ class TrialConfig:
     suction_radius_mm: float = 4.0  # the catchment of a 5 mm suction tip
     suction_rate_ml_s: float = 6.0
     depth: DepthName = "stereo"  # "stereo" (SGBM on the simulated pair) or "exact" (oracle)
+    # Stereo matched at this (width, height), the pair resized to it (the paper: PSMNet at
+    # 640x480 on its 1920x1080 pairs, Sec. V-B); None: at the camera's size.
+    depth_size: tuple[int, int] | None = None
     calibration_error_deg: float = 0.0  # deliberate error in T_base_camera, for robustness
     calibration_error_mm: float = 0.0
     # The scope moved mid-trial (a lab moves the ECM): by scope_move_mm (dx, dy, dz, world
@@ -104,6 +174,12 @@ class TrialConfig:
         if len(self.scope_move_mm) != 3 or not all(np.isfinite(self.scope_move_mm)):
             raise ValueError(f"scope_move_mm must be (dx, dy, dz) in mm, got "
                              f"{self.scope_move_mm!r}")
+        if self.depth_size is not None and (len(self.depth_size) != 2 or not all(
+                isinstance(v, int) and 16 <= v for v in self.depth_size)):
+            raise ValueError(f"depth_size must be (width, height) in px, at least 16 each, got "
+                             f"{self.depth_size!r}")
+        if self.depth_size is not None:  # a sweep's spec gives it as a list
+            object.__setattr__(self, "depth_size", tuple(self.depth_size))
         if not 0 < self.clear_fraction < 1:
             raise ValueError(f"clear_fraction must lie in (0, 1), got {self.clear_fraction}")
 
@@ -132,6 +208,14 @@ class TrialMetrics:
     registration_error_deg: float = 0.0
     registration_within_s: float | None = None
     registration_holds: int = 0
+    # Issue 23: the first proposed trajectory's end point (the planner's estimate of where
+    # the blood comes from) against the true injection point: in the trial's image (px) and
+    # at the tissue (mm, the end point lifted with the simulator's exact depth). None until
+    # a trajectory is proposed.
+    source_error_px: float | None = None
+    source_error_mm: float | None = None
+    # that end point, (row, col); not in as_dict, whose values are numbers (the REST API's)
+    source_end_px: tuple[float, float] | None = None
 
     @property
     def liquid_suctioned_pct(self) -> float:
@@ -167,7 +251,9 @@ class TrialMetrics:
                 "registration_error_mm": self.registration_error_mm,
                 "registration_error_deg": self.registration_error_deg,
                 "registration_within_s": self.registration_within_s,
-                "registration_holds": self.registration_holds}
+                "registration_holds": self.registration_holds,
+                "source_error_px": self.source_error_px,
+                "source_error_mm": self.source_error_mm}
 
 
 class Trial:
@@ -189,7 +275,8 @@ class Trial:
                               calibration_error_mm=cfg.calibration_error_mm,
                               calibration_seed=cfg.seed,
                               suction_radius_mm=cfg.suction_radius_mm,
-                              suction_rate_ml_s=cfg.suction_rate_ml_s, arm_lag_s=cfg.arm_lag_s)
+                              suction_rate_ml_s=cfg.suction_rate_ml_s, arm_lag_s=cfg.arm_lag_s,
+                              depth_size=cfg.depth_size)
         self.world.place_tip(cfg.start_world_mm)
         loop_config = cfg.loop
         if cfg.rest_world_mm is not None:  # world mm, known to the world: the loop's base m
@@ -300,6 +387,19 @@ class Trial:
                     and m.registration_error_mm < REGISTRATION_WITHIN_MM):
                 m.registration_within_s = max(0.0, self.time_s - lm.execute_start_s)
         m.registration_holds = lm.registration_holds
+        if m.source_error_px is None and lm.proposals:
+            # The first proposal: still the loop's (waiting, executing), or declined in the
+            # step that made it, its path then the frame result it was planned from.
+            proposal, result = self.loop.proposal, self.loop.last_result
+            path = None
+            if proposal is not None and proposal.id == 1:
+                path = proposal.trajectory_px
+            elif proposal is None and lm.proposals == 1 and result is not None:
+                path = result.trajectory
+            if path is not None and len(path):
+                end = np.asarray(path, float)[-1]
+                m.source_end_px = (float(end[0]), float(end[1]))
+                m.source_error_px, m.source_error_mm = source_error(self.field, end)
 
     def abort(self) -> bool:
         """Stop the arm now (within this tick) and end the execution."""

@@ -159,13 +159,15 @@ class SimWorld:
         calibration_seed: seeds the error's direction.
         suction_radius_mm, suction_rate_ml_s: the suction tip's catchment and rate.
         arm_lag_s: the joints' first-order lag behind the setpoint (sim.psm).
+        depth_size: (width, height) stereo is matched at (core.ports.StereoDepth's
+            work_size); None: the camera's.
     """
 
     def __init__(self, field: SurgicalField, rcm_world_mm=(60.0, -10.0, -110.0), *,
                  depth: DepthName = "stereo", calibration_error_deg: float = 0.0,
                  calibration_error_mm: float = 0.0, calibration_seed: int = 0,
                  suction_radius_mm: float = 4.0, suction_rate_ml_s: float = 6.0,
-                 arm_lag_s: float = 0.0) -> None:
+                 arm_lag_s: float = 0.0, depth_size: tuple[int, int] | None = None) -> None:
         if depth not in DEPTH_SOURCES:
             raise ValueError(f"depth must be one of {', '.join(DEPTH_SOURCES)}, got {depth!r}")
         self.field = field
@@ -195,7 +197,7 @@ class SimWorld:
         far_mm = camera_height_mm - float(field.terrain_mm.min()) + 10.0
         self.depth = (ExactDepth(self.camera) if depth == "exact" else
                       StereoDepth(self.calibration.camera, field.endoscope.baseline_mm,
-                                  near_mm, far_mm))
+                                  near_mm, far_mm, work_size=depth_size))
         self._next_frame_s = 0.0
 
     # -- set-up ---------------------------------------------------------------------------

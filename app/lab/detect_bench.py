@@ -8,23 +8,28 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
+import cv2
 import numpy as np
 
 from app.lab.composite_bench import REAL_FRAMES, clip_seed, composite_clip
-from app.lab.evaluation import METHODS, score_stream
+from app.lab.evaluation import METHODS, detected_mask
 from app.lab.executor import Task, execute
 from app.lab.params import SpecError, configure
 from app.lab.real_bench import SHARED_REAL, VIDEO_SUFFIXES
-from core import PipelineConfig
+from core import Pipeline, PipelineConfig, iou
+from sim.composite import Composite, CompositeConfig
 from sim.field import SurgicalField, record
 from sim.scenes import DETECTION_SCENES
-from sim.scope import MOTION_SCENES, motion_frames
+from sim.scope import MOTION_SCENES, MovingScope
+from sim.trial import project_world_mm, source_error, source_world_mm, tissue_world_mm
 
-__all__ = ["ALL_SCENES", "BENCH_FRAMES", "BENCH_SEEDS", "REAL_PREFIX", "box_plot",
-           "real_scenes", "run_detection_benchmark", "scene_frames", "table", "variant"]
+__all__ = ["ALL_SCENES", "BENCH_FRAMES", "BENCH_SEEDS", "REAL_PREFIX", "SOURCE_KEYS",
+           "SourceError", "box_plot", "moving_source_px", "real_scenes", "run_detection_benchmark",
+           "scene_frames", "scene_stream", "source_summary", "table", "variant"]
 
 BENCH_FRAMES = 61  # as the paper's simulated scenes
 REAL_PREFIX = "real:"  # composites of sim.composite over the real clips in SHARED_REAL
@@ -51,21 +56,159 @@ def _real_clip(scene: str, folder: Path = SHARED_REAL) -> Path:
     return found[0]
 
 
-def scene_frames(scene: str, frames: int = BENCH_FRAMES, variant: int = 0
-                 ) -> tuple[list, dict]:
-    """The scene's benchmark sequence: (images, {frame: truth mask}); `variant` > 0 renders
-    it at another seed (BENCH_SEEDS + 100 x variant), for sweeps over seeds. A `real:` scene
-    is the composite of its clip's first `frames` frames (REAL_FRAMES at most, fewer if the
-    clip is shorter), at the clip's seed (clip_seed) + 100 x variant."""
+# Issue 23: how far an image point (row, col px; a path's end point, the planner's estimate
+# of the bleeding source) in frame `index` lies from the scene's true source: (px in that
+# frame, mm at the tissue, whether the source lies inside that frame at all).
+SourceError = Callable[[int, np.ndarray], tuple[float, float, bool]]
+# What a pipeline row adds (None where no path was planned): the end point's distance to the
+# true source, the median over the frames with a path and at the first ready path (the one
+# the autonomy loop would offer), that frame, in how many frames there was a path, and in
+# how many of those the source itself was in view (a moving scope's view spans 65 % of the
+# field: most motion scenes' sources lie outside it).
+SOURCE_KEYS = ("source_error_px_median", "source_error_mm_median", "source_error_px_first",
+               "source_error_mm_first", "source_first_frame", "source_frames",
+               "source_in_view")
+
+
+def _inside(row: float, col: float, shape: tuple[int, ...]) -> bool:
+    return bool(-0.5 <= row < shape[0] - 0.5 and -0.5 <= col < shape[1] - 0.5)
+
+
+def _field_source(field: SurgicalField) -> SourceError:
+    """A still scope's: its one view of the field."""
+    view = field.endoscope.left
+    row, col = project_world_mm(view, source_world_mm(field))
+    seen = _inside(row, col, view.depth_mm.shape)
+    return lambda index, end_rc: (*source_error(field, end_rc, view), seen)
+
+
+def _out_from_big(scope: MovingScope, index: int) -> np.ndarray:
+    """The 2x3 affine from the big render's pixels (x, y) to frame `index`'s, as
+    MovingScope.next_frame warps it."""
+    base_from_big = np.vstack([cv2.invertAffineTransform(scope.big_from_base), [0.0, 0.0, 1.0]])
+    return np.asarray(scope.camera_at(index) @ base_from_big)
+
+
+def moving_source_px(scope: MovingScope, index: int) -> tuple[float, float]:
+    """Where a motion scene's true source is in frame `index`: (row, col) px, perhaps
+    outside the frame."""
+    row, col = project_world_mm(scope.field.endoscope.left, source_world_mm(scope.field))
+    x, y = _out_from_big(scope, index) @ np.array([col, row, 1.0])
+    return float(y), float(x)
+
+
+def _moving_source(scope: MovingScope) -> SourceError:
+    """A moving scope's (sim.scope): frame `index` is a similarity warp of the field's big
+    render, so its pixel is taken back into that render and lifted there."""
+    view = scope.field.endoscope.left
+    source = source_world_mm(scope.field)
+
+    def error(index: int, end_rc: np.ndarray) -> tuple[float, float, bool]:
+        end = np.asarray(end_rc, float).reshape(2)
+        y, x = moving_source_px(scope, index)
+        big_from_out = cv2.invertAffineTransform(_out_from_big(scope, index))
+        bx, by = big_from_out @ np.array([end[1], end[0], 1.0])
+        return (float(np.hypot(end[0] - y, end[1] - x)),
+                float(np.linalg.norm(tissue_world_mm(view, np.array([by, bx])) - source)),
+                _inside(y, x, (scope.height, scope.width)))
+
+    return error
+
+
+def _composite_source(composite: Composite, config: CompositeConfig | None = None
+                      ) -> SourceError:
+    """A real composite's (sim.composite): its source is a point of the first frame, carried
+    into frame t by `camera[t]`; mm on its fluid's flat grid (the first frame's width spans
+    `view_width_mm`)."""
+    mm_per_px = (config or CompositeConfig()).view_width_mm / composite.frames.shape[2]
+    row, col = composite.source_rc
+
+    def error(index: int, end_rc: np.ndarray) -> tuple[float, float, bool]:
+        camera = composite.camera[index]
+        end = np.asarray(end_rc, float).reshape(2)
+        x, y = camera @ np.array([col, row, 1.0])
+        fx, fy = cv2.invertAffineTransform(camera) @ np.array([end[1], end[0], 1.0])
+        return (float(np.hypot(end[0] - y, end[1] - x)),
+                float(mm_per_px * np.hypot(fy - row, fx - col)),
+                _inside(y, x, composite.frames.shape[1:3]))
+
+    return error
+
+
+def scene_stream(scene: str, frames: int = BENCH_FRAMES, variant: int = 0
+                 ) -> tuple[list[np.ndarray], dict[int, np.ndarray], SourceError]:
+    """scene_frames' sequence and where its true bleeding source is, frame by frame."""
     if scene.startswith(REAL_PREFIX):
         path = _real_clip(scene)
         composite, _ = composite_clip(path, clip_seed(path) + 100 * variant,
                                       frames=min(frames, REAL_FRAMES))
-        return list(composite.frames), dict(enumerate(composite.masks))
+        return (list(composite.frames), dict(enumerate(composite.masks)),
+                _composite_source(composite))
     seed = BENCH_SEEDS[scene] + 100 * variant
     if scene in MOTION_SCENES:
-        return motion_frames(scene, frames, seed=seed)
-    return record(SurgicalField(scene, seed=seed), frames)
+        scope = MovingScope(scene, seed=seed)
+        return (*record(scope, frames), _moving_source(scope))
+    field = SurgicalField(scene, seed=seed)
+    return (*record(field, frames), _field_source(field))
+
+
+def scene_frames(scene: str, frames: int = BENCH_FRAMES, variant: int = 0
+                 ) -> tuple[list[np.ndarray], dict[int, np.ndarray]]:
+    """The scene's benchmark sequence: (images, {frame: truth mask}); `variant` > 0 renders
+    it at another seed (BENCH_SEEDS + 100 x variant), for sweeps over seeds. A `real:` scene
+    is the composite of its clip's first `frames` frames (REAL_FRAMES at most, fewer if the
+    clip is shorter), at the clip's seed (clip_seed) + 100 x variant."""
+    images, truth, _ = scene_stream(scene, frames, variant)
+    return images, truth
+
+
+def _score_and_locate(frames: Iterable[np.ndarray], truth: Mapping[int, np.ndarray],
+                      config: PipelineConfig, methods: Iterable[str] = METHODS
+                      ) -> tuple[dict[str, dict[int, float]], list[tuple[np.ndarray, bool] | None]]:
+    """app.lab.evaluation.score_stream's scores, from the same one pipeline run, and each
+    frame's path end point with whether the path was ready ((row, col) input px, ready), or
+    None where the frame had no path."""
+    methods = tuple(methods)
+    pipeline = Pipeline(config)
+    scores: dict[str, dict[int, float]] = {m: {} for m in methods}
+    ends: list[tuple[np.ndarray, bool] | None] = []
+    for index, frame in enumerate(frames):
+        result = pipeline.step(frame)
+        if index in truth:
+            mask = truth[index]
+            if mask.shape != frame.shape[:2]:
+                raise ValueError(f"truth for frame {index} is {mask.shape[1]}x{mask.shape[0]} "
+                                 f"but the frames are {frame.shape[1]}x{frame.shape[0]}")
+            for method in methods:
+                scores[method][index] = iou(
+                    detected_mask(result, method, config.hmm.gamma_o), mask)
+        path = result.trajectory
+        ends.append((np.asarray(path[-1], float), bool(result.ready)) if len(path) else None)
+    return scores, ends
+
+
+def source_summary(ends: Sequence[tuple[np.ndarray, bool] | None],
+                   locate: SourceError | None) -> dict[str, Any]:
+    """SOURCE_KEYS from each frame's path end point (None: no path) and the scene's source
+    (None: unknown, every key None but the counts, 0)."""
+    out: dict[str, Any] = dict.fromkeys(SOURCE_KEYS)
+    out["source_frames"] = out["source_in_view"] = 0
+    if locate is None:
+        return out
+    # (frame, px, mm, source in view, ready)
+    errors = [(index, *locate(index, end[0]), end[1]) for index, end in enumerate(ends)
+              if end is not None]
+    if not errors:
+        return out
+    out["source_frames"] = len(errors)
+    out["source_in_view"] = sum(bool(e[3]) for e in errors)
+    out["source_error_px_median"] = float(np.median([e[1] for e in errors]))
+    out["source_error_mm_median"] = float(np.median([e[2] for e in errors]))
+    ready = next((e for e in errors if e[4]), None)
+    if ready is not None:
+        out["source_first_frame"] = ready[0]
+        out["source_error_px_first"], out["source_error_mm_first"] = ready[1], ready[2]
+    return out
 
 
 def variant(flow: str, observation: str) -> str:
@@ -87,9 +230,10 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
     `real:` scenes (real_scenes) are composites of `real_frames` frames (fewer where the
     clip is shorter), in this process only.
 
-    Each row holds scene, flow, observation, method, mean_iou, median_iou and frames;
-    per_frame maps "scene/variant/method" to the list of per-frame IoUs (for the box
-    plot), variant as `variant` writes it.
+    Each row holds scene, flow, observation, method, mean_iou, median_iou and frames; a
+    "pipeline" row also SOURCE_KEYS, how far its paths' end points lie from the scene's true
+    bleeding source (source_summary); per_frame maps "scene/variant/method" to the list of
+    per-frame IoUs (for the box plot), variant as `variant` writes it.
     """
     config = config or PipelineConfig()
     rows, per_frame = [], {}
@@ -100,22 +244,25 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
         _on_workers(config, flows, scenes, frames, observations, workers, on_step)
     for scene in scenes:
         if done is None:
-            images, truth = scene_frames(
+            images, truth, locate = scene_stream(
                 scene, real_frames if scene.startswith(REAL_PREFIX) else frames)
         for flow in flows:
             for observation in observations:
                 if done is None:
                     run = dataclasses.replace(config.with_flow(flow), observation=observation)
-                    scores = score_stream(images, truth, run, METHODS)
+                    scores, ends = _score_and_locate(images, truth, run, METHODS)
+                    source = source_summary(ends, locate)
                 else:
                     scores = done[scene, flow, observation]
+                    source = scores["source"]
                 label = variant(flow, observation)
                 for method in METHODS:
                     values = np.array([scores[method][t] for t in sorted(scores[method])])
                     rows.append({"scene": scene, "flow": flow, "observation": observation,
                                  "method": method, "mean_iou": float(values.mean()),
                                  "median_iou": float(np.median(values)),
-                                 "frames": len(values)})
+                                 "frames": len(values),
+                                 **(source if method == "pipeline" else {})})
                     per_frame[f"{scene}/{label}/{method}"] = values.tolist()
                 if on_step and done is None:
                     on_step(f"{scene}/{label}")
@@ -144,11 +291,13 @@ def detect_config(params: dict, seed: int) -> tuple[str, int, PipelineConfig]:
 
 def run_detect_task(task: Task) -> dict:
     """One detection task's stream, scored here: mean, median and per-frame IoU of each
-    method (the threshold's prefixed `threshold_`)."""
+    method (the threshold's prefixed `threshold_`), and the pipeline's paths' end points
+    against the true source (SOURCE_KEYS)."""
     scene, frames, config = detect_config(task.params, task.seed)
-    images, truth = scene_frames(scene, frames, variant=task.seed)
-    out = {}
-    for method, values in score_stream(images, truth, config).items():
+    images, truth, locate = scene_stream(scene, frames, variant=task.seed)
+    scores, ends = _score_and_locate(images, truth, config)
+    out = source_summary(ends, locate)
+    for method, values in scores.items():
         iou = np.array([values[t] for t in sorted(values)])
         prefix = "" if method == "pipeline" else f"{method}_"
         out[f"{prefix}mean_iou"] = float(iou.mean())
@@ -181,7 +330,8 @@ def _on_workers(config: PipelineConfig, flows, scenes, frames, observations, wor
         m = outcome["metrics"]
         out[p["detect.scene"], p["detect.flow"], p["pipeline.observation"]] = {
             "pipeline": dict(enumerate(m["per_frame_iou"])),
-            "threshold": dict(enumerate(m["threshold_per_frame_iou"]))}
+            "threshold": dict(enumerate(m["threshold_per_frame_iou"])),
+            "source": {key: m.get(key) for key in SOURCE_KEYS}}
         if on_step:
             on_step(f"{p['detect.scene']}/{variant(p['detect.flow'], p['pipeline.observation'])}")
 
@@ -193,20 +343,37 @@ def _label(row: dict) -> str:
     return variant(row["flow"], row.get("observation", "threshold"))
 
 
+def _source(row: dict[str, Any], which: str) -> str:
+    px, mm = row.get(f"source_error_px_{which}"), row.get(f"source_error_mm_{which}")
+    return "-" if px is None or mm is None else f"{px:5.1f} / {mm:4.1f}"
+
+
+def _in_view(row: dict[str, Any]) -> str:
+    frames = row.get("source_frames")
+    return "-" if not frames else f"{row.get('source_in_view', 0)}/{frames}"
+
+
 def table(rows: list[dict]) -> str:
     """A readable table: one line per scene and backend, pipeline and threshold side by side,
-    then the mean over the still scenes, the motion scenes and all, per backend."""
+    then the mean over the still scenes, the motion scenes and all, per backend. `source`:
+    how far the pipeline's path end point lies from the true bleeding source, px in the
+    frame / mm at the tissue, the median over the frames with a path and at the first ready
+    path ("-": no path, or no known source); `in view`: of the frames with a path, those
+    whose true source lies inside the frame (out of view, no end point can reach it)."""
     index = {(r["scene"], _label(r), r["method"]): r for r in rows}
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
     flows = list(dict.fromkeys(_label(r) for r in rows))
     width = max([15, *(len(s) for s in scenes)])
     lines = [f"{'scene':>{width}} {'flow':>16} {'pipeline mean/median':>22} "
-             f"{'threshold mean/median':>22}"]
+             f"{'threshold mean/median':>22} {'source px/mm median':>20} "
+             f"{'first ready':>15} {'in view':>8}"]
     for scene in scenes:
         for flow in flows:
             p, t = index[(scene, flow, "pipeline")], index[(scene, flow, "threshold")]
             lines.append(f"{scene:>{width}} {flow:>16} {p['mean_iou']:12.3f} / "
-                         f"{p['median_iou']:.3f} {t['mean_iou']:12.3f} / {t['median_iou']:.3f}")
+                         f"{p['median_iou']:.3f} {t['mean_iou']:12.3f} / {t['median_iou']:.3f} "
+                         f"{_source(p, 'median'):>20} {_source(p, 'first'):>15} "
+                         f"{_in_view(p):>8}")
     still = [s for s in scenes if s in DETECTION_SCENES]
     moving = [s for s in scenes if s in MOTION_SCENES]
     real = [s for s in scenes if s.startswith(REAL_PREFIX)]

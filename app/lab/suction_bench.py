@@ -25,7 +25,7 @@ PAPER_TABLE_I = {"top-left": (96.7, 4.1, 45.3), "top-right": (93.6, 2.6, 47.4),
 BENCH_CONFIG = TrialConfig(width=320, height=240, pipeline=PipelineConfig())
 COLUMNS = ("liquid_suctioned_pct", "liquid_remaining_pct", "time_to_react_s", "time_to_execute_s",
            "max_penetration_mm", "path_length_mm", "registration_error_mm",
-           "registration_within_s")
+           "registration_within_s", "source_error_mm", "source_error_px")
 
 
 def _changes(base: Any, bench: Any = BENCH_CONFIG, prefix: str = "trial.") -> dict:
@@ -125,7 +125,8 @@ def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfi
                    "calibration_error_deg": base.calibration_error_deg,
                    "calibration_error_mm": base.calibration_error_mm, "trials": trials}
             for column in COLUMNS:
-                values = np.array([r[column] for r in runs if r[column] is not None], float)
+                values = np.array([r.get(column) for r in runs if r.get(column) is not None],
+                                  float)
                 row[column] = float(values.mean()) if values.size else None
                 row[column + "_sd"] = float(values.std()) if values.size else None
             row["reacted"] = sum(r["time_to_react_s"] is not None for r in runs)
@@ -139,15 +140,27 @@ def run_suction_benchmark(trials: int, modes: Sequence[str], *, base: TrialConfi
 
 
 def _cell(row: dict, column: str, fmt: str) -> str:
-    value, spread = row[column], row[column + "_sd"]
+    value, spread = row.get(column), row.get(column + "_sd")
     return "-" if value is None else f"{value:{fmt}} +-{spread:{fmt}}"
 
 
+def _source_cell(row: dict[str, Any]) -> str:
+    """The first path's end point from the true source: mm at the tissue +- sd (px)."""
+    mm, px = row.get("source_error_mm"), row.get("source_error_px")
+    if mm is None or px is None:
+        return "-"
+    return f"{_cell(row, 'source_error_mm', '4.1f')} ({px:3.0f})"
+
+
 def table(rows: list[dict]) -> str:
-    """Table I of the paper beside ClearField's, per injection point and mode."""
+    """Table I of the paper beside ClearField's, per injection point and mode; `source mm
+    (px)`: how far the first path's end point, the planner's estimate of the bleeding
+    source, lies from the true injection point, at the tissue (mean +- sd) and in the
+    image (mean, px at the trial's resolution)."""
     lines = [f"{'injection':>13} {'mode':>11} {'depth':>6} | {'suctioned %':>15} {'min %':>6} "
              f"{'left %':>6} {'react s':>13} {'execute s':>13} {'penetr. mm':>13} {'max':>5} "
-             f"{'reg. err mm':>13} | paper: {'%':>5} {'react':>6} {'execute':>7}"]
+             f"{'reg. err mm':>13} {'source mm (px)':>18} | paper: {'%':>5} {'react':>6} "
+             f"{'execute':>7}"]
     for row in rows:
         paper = PAPER_TABLE_I[row["injection"]]
         lines.append(f"{row['injection']:>13} {row['mode']:>11} {row['depth']:>6} | "
@@ -158,6 +171,7 @@ def table(rows: list[dict]) -> str:
                      f"{_cell(row, 'time_to_execute_s', '4.1f'):>13} "
                      f"{_cell(row, 'max_penetration_mm', '4.1f'):>13} "
                      f"{row['max_penetration_mm_max']:5.2f} "
-                     f"{_cell(row, 'registration_error_mm', '4.2f'):>13} | "
+                     f"{_cell(row, 'registration_error_mm', '4.2f'):>13} "
+                     f"{_source_cell(row):>18} | "
                      f"       {paper[0]:5.1f} {paper[1]:6.1f} {paper[2]:7.1f}")
     return "\n".join(lines)

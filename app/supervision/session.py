@@ -28,7 +28,9 @@ from sim.trial import Trial, TrialConfig
 __all__ = ["ARMS", "MODES", "TRIAL_SCENES", "SimSession", "SourceSpec", "TrialRequest",
            "TrialRequestError", "VideoSession", "make_session"]
 
-TRIAL_SCENES = ("cavity",)  # the scenes built for suction trials (the paper's cavity)
+# The scenes built for suction trials: ClearField's bowl, and the paper's phantom from its
+# text (sim.scenes).
+TRIAL_SCENES = ("cavity", "paper-phantom")
 ArmName = Literal["sim", "ros", "none"]
 ARMS: tuple[str, ...] = get_args(ArmName)
 

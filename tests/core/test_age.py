@@ -26,6 +26,20 @@ def test_points_follow_the_age_gradient_of_a_stream():
     assert start == (3, 19)  # newest column, middle of the stream
 
 
+def test_the_end_is_the_middle_of_the_oldest_blob_not_its_edge_nearest_the_widest_part():
+    # A pool (a disc of radius 18 about (20, 30)) whose oldest pixels are a 7x7 patch in its
+    # left half: the source blob. Its own middle is (20, 18); the patch's pixel deepest in
+    # the pool is on its right edge, (20, 21), towards the pool's middle.
+    rows, cols = np.indices((41, 61))
+    region = (rows - 20) ** 2 + (cols - 30) ** 2 <= 18 ** 2
+    counts = region.astype(np.int32)
+    counts[17:24, 15:22] = 9
+    assert region[17:24, 15:22].all()
+    start, end = pick_points(counts, region)
+    assert end == (20, 18)
+    assert counts[start] == 1
+
+
 def test_eroded_region_keeps_points_off_the_edge():
     region = np.zeros((9, 9), bool)
     region[1:8, 1:8] = True
