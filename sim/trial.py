@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
 
 from core import PipelineConfig
 from core.autonomy import (
@@ -26,78 +25,12 @@ from core.autonomy import (
 )
 from core.geometry import invert
 from core.registration import correction
-from sim.field import SurgicalField
-from sim.render import View
+from sim.field import SurgicalField, source_error
 from sim.world import DEPTH_SOURCES, TICK_S, DepthName, SimWorld
 
-__all__ = ["Decision", "Proposal", "Trial", "TrialConfig", "TrialMetrics", "auto_approve",
-           "project_world_mm", "source_error", "source_world_mm", "tissue_world_mm"]
+__all__ = ["Decision", "Proposal", "Trial", "TrialConfig", "TrialMetrics", "auto_approve"]
 
 REGISTRATION_WITHIN_MM = 1.5  # issue 20: the estimate this close within 10 s of executing
-
-
-# -- the true bleeding source, against the planner's estimate (issue 23) -------------------
-def _bilinear(grid: np.ndarray, rows: ArrayLike, cols: ArrayLike) -> NDArray[np.float64]:
-    """`grid` at fractional (rows, cols), bilinear, its border replicated (as sim.render's
-    cv2.remap samples the terrain and the depth)."""
-    h, w = grid.shape  # at least 2 x 2: a terrain, an image
-    r = np.clip(np.asarray(rows, float), 0.0, h - 1.0)
-    c = np.clip(np.asarray(cols, float), 0.0, w - 1.0)
-    r0 = np.clip(np.floor(r).astype(int), 0, h - 2)
-    c0 = np.clip(np.floor(c).astype(int), 0, w - 2)
-    r1, c1 = r0 + 1, c0 + 1
-    fr, fc = r - r0, c - c0
-    top = grid[r0, c0] * (1 - fc) + grid[r0, c1] * fc
-    bottom = grid[r1, c0] * (1 - fc) + grid[r1, c1] * fc
-    return np.asarray(top * (1 - fr) + bottom * fr, float)
-
-
-def source_world_mm(field: SurgicalField) -> NDArray[np.float64]:
-    """The field's injection point on the tissue: float64 (3,) world mm, its (x, y) the
-    scene's `Injection.xy_mm` and z = -(the terrain's height there) (world z points down)."""
-    x, y = field.scene.injection(field.injection_name).xy_mm
-    cell = field.scene.cell_mm
-    height = _bilinear(field.terrain_mm, np.array(y / cell - 0.5), np.array(x / cell - 0.5))
-    return np.array([x, y, -float(height)], float)
-
-
-def project_world_mm(view: View, points_mm: ArrayLike) -> NDArray[np.float64]:
-    """World points (N, 3) or (3,), mm, as the view's pinhole camera sees them: float64
-    (N, 2) or (2,) (row, col) image pixels (pixel centres at integers, as the renderer's)."""
-    points = np.asarray(points_mm, float)
-    k, centre = view.camera.intrinsics, np.asarray(view.camera.position_mm, float)
-    rel = points.reshape(-1, 3) - centre  # the scope looks straight down: no rotation
-    out = np.stack([k.cy + k.fy * rel[:, 1] / rel[:, 2], k.cx + k.fx * rel[:, 0] / rel[:, 2]],
-                   axis=-1)
-    return np.asarray(out.reshape(points.shape[:-1] + (2,)), np.float64)
-
-
-def tissue_world_mm(view: View, pixels_rc: ArrayLike) -> NDArray[np.float64]:
-    """Where the rays of image pixels (N, 2) or (2,) (row, col), fractional allowed, meet
-    the tissue: float64 (N, 3) or (3,) world mm, lifted with the simulator's exact depth
-    (the view's ray cast of the terrain; blood on it is not counted)."""
-    pixels = np.asarray(pixels_rc, float)
-    rc = pixels.reshape(-1, 2)
-    k, centre = view.camera.intrinsics, np.asarray(view.camera.position_mm, float)
-    depth = _bilinear(view.depth_mm, rc[:, 0], rc[:, 1])
-    rays = np.stack([(rc[:, 1] - k.cx) / k.fx, (rc[:, 0] - k.cy) / k.fy, np.ones(len(rc))],
-                    axis=-1)
-    return np.asarray((centre + depth[:, None] * rays).reshape(pixels.shape[:-1] + (3,)),
-                      np.float64)
-
-
-def source_error(field: SurgicalField, end_rc: ArrayLike, view: View | None = None
-                 ) -> tuple[float, float]:
-    """How far an image point (row, col px; a path's end point) lies from the field's true
-    bleeding source: (px in the image, mm at the tissue), the point lifted with the exact
-    depth against the injection point on the terrain. `view`: the camera that took the
-    image (default: the field's scope as it is now)."""
-    view = field.endoscope.left if view is None else view
-    end = np.asarray(end_rc, float).reshape(2)
-    source = source_world_mm(field)
-    px = float(np.linalg.norm(end - project_world_mm(view, source)))
-    mm = float(np.linalg.norm(tissue_world_mm(view, end) - source))
-    return px, mm
 
 
 @dataclass(frozen=True)

@@ -16,16 +16,22 @@ import cv2
 import numpy as np
 
 from app.lab.composite_bench import REAL_FRAMES, clip_seed, composite_clip
-from app.lab.evaluation import METHODS, detected_mask
+from app.lab.evaluation import METHODS, score_stream
 from app.lab.executor import Task, execute
 from app.lab.params import SpecError, configure
 from app.lab.real_bench import SHARED_REAL, VIDEO_SUFFIXES
-from core import Pipeline, PipelineConfig, iou
+from core import FrameResult, PipelineConfig
 from sim.composite import Composite, CompositeConfig
-from sim.field import SurgicalField, record
+from sim.field import (
+    SurgicalField,
+    project_world_mm,
+    record,
+    source_error,
+    source_world_mm,
+    tissue_world_mm,
+)
 from sim.scenes import DETECTION_SCENES
 from sim.scope import MOTION_SCENES, MovingScope
-from sim.trial import project_world_mm, source_error, source_world_mm, tissue_world_mm
 
 __all__ = ["ALL_SCENES", "BENCH_FRAMES", "BENCH_SEEDS", "REAL_PREFIX", "SOURCE_KEYS",
            "SourceError", "box_plot", "moving_source_px", "real_scenes", "run_detection_benchmark",
@@ -165,26 +171,16 @@ def scene_frames(scene: str, frames: int = BENCH_FRAMES, variant: int = 0
 def _score_and_locate(frames: Iterable[np.ndarray], truth: Mapping[int, np.ndarray],
                       config: PipelineConfig, methods: Iterable[str] = METHODS
                       ) -> tuple[dict[str, dict[int, float]], list[tuple[np.ndarray, bool] | None]]:
-    """app.lab.evaluation.score_stream's scores, from the same one pipeline run, and each
+    """app.lab.evaluation.score_stream's scores, and from the same one pipeline run each
     frame's path end point with whether the path was ready ((row, col) input px, ready), or
     None where the frame had no path."""
-    methods = tuple(methods)
-    pipeline = Pipeline(config)
-    scores: dict[str, dict[int, float]] = {m: {} for m in methods}
     ends: list[tuple[np.ndarray, bool] | None] = []
-    for index, frame in enumerate(frames):
-        result = pipeline.step(frame)
-        if index in truth:
-            mask = truth[index]
-            if mask.shape != frame.shape[:2]:
-                raise ValueError(f"truth for frame {index} is {mask.shape[1]}x{mask.shape[0]} "
-                                 f"but the frames are {frame.shape[1]}x{frame.shape[0]}")
-            for method in methods:
-                scores[method][index] = iou(
-                    detected_mask(result, method, config.hmm.gamma_o), mask)
+
+    def keep_end(index: int, result: FrameResult) -> None:
         path = result.trajectory
         ends.append((np.asarray(path[-1], float), bool(result.ready)) if len(path) else None)
-    return scores, ends
+
+    return score_stream(frames, truth, config, methods, on_result=keep_end), ends
 
 
 def source_summary(ends: Sequence[tuple[np.ndarray, bool] | None],

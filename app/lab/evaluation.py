@@ -44,7 +44,7 @@ def detected_mask(result: FrameResult, method: str,
 
 def score_stream(frames: Iterable[np.ndarray], truth: Mapping[int, np.ndarray],
                  config: PipelineConfig, methods: Iterable[str] = METHODS,
-                 on_frame=None) -> dict[str, dict[int, float]]:
+                 on_frame=None, on_result=None) -> dict[str, dict[int, float]]:
     """Run one pipeline over the frames and score every annotated frame.
 
     Args:
@@ -53,6 +53,8 @@ def score_stream(frames: Iterable[np.ndarray], truth: Mapping[int, np.ndarray],
         config: the pipeline configuration.
         methods: which of ALL_METHODS to score (one pipeline run serves them all).
         on_frame: optional callback(index) after each frame, for progress bars.
+        on_result: optional callback(index, FrameResult) after each frame, for what else a
+            benchmark reads of it (the path's end point).
 
     Returns:
         method -> {frame index: IoU}. Raises ValueError if a truth mask's shape differs
@@ -71,6 +73,8 @@ def score_stream(frames: Iterable[np.ndarray], truth: Mapping[int, np.ndarray],
             for method in methods:
                 scores[method][index] = iou(
                     detected_mask(result, method, config.hmm.gamma_o), mask)
+        if on_result:
+            on_result(index, result)
         if on_frame:
             on_frame(index)
     return scores

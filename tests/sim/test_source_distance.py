@@ -8,16 +8,16 @@ import pytest
 
 from app.lab.suction_bench import BENCH_CONFIG
 from core.autonomy import Decision
-from sim.field import SurgicalField
-from sim.render import Camera, Intrinsics, View
-from sim.scenes import get_scene
-from sim.trial import (
-    Trial,
+from sim.field import (
+    SurgicalField,
     project_world_mm,
     source_error,
     source_world_mm,
     tissue_world_mm,
 )
+from sim.render import Camera, Intrinsics, View
+from sim.scenes import get_scene
+from sim.trial import Trial
 
 # A 320x240 pinhole over the field's middle, 100 mm above z = 0, f = 256 px (sim.render's
 # 0.96 x min(320 / 120, 240 / 90) x 100).
