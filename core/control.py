@@ -3,7 +3,8 @@
 Every control period (100 Hz) the tip's setpoint moves at most gamma_s = 0.75 mm along the
 straight line to the current goal (eqs. 12-13); a goal counts as reached once the tip is
 within 2 mm of it. At every waypoint the tool probes 5 mm along gravity and back. Every
-goal is checked against the joint limits and the workspace box before anything moves.
+goal is checked against the joint limits and the workspace box before anything moves; a tip
+that comes no closer to its goal for 5 s is a stuck arm, and holds.
 
 Positions are tip positions in the arm's base frame, in metres; the goals arrive already
 in that frame. Where this departs from eq. 13: docs/algorithm.md.
@@ -42,12 +43,15 @@ class ControlParams:
     workspace_min_m: tuple[float, float, float] = (-0.07, -0.07, -0.19)  # base frame
     workspace_max_m: tuple[float, float, float] = (0.07, 0.07, -0.06)  # base frame
     gravity_base: tuple[float, float, float] = (0.0, 0.0, -1.0)  # unit vector, base frame
-    # Not in the paper: the time allowed per goal (waypoint or probe goal). The default box's
-    # longest straight move (~0.2 m) takes 2.7 s at 0.75 mm per 10 ms.
+    # Not in the paper: how long the tip may go without coming progress_m closer to its goal
+    # (waypoint or probe goal) before the arm counts as stuck. Progress, not the goal's whole
+    # time: an arm that trails its setpoints (a PID, a stale measured_cp over ROS) covers the
+    # default box's longest move (~0.2 m, 2.7 s at 0.75 mm per 10 ms) several times slower.
     timeout_s: float = 5.0
+    progress_m: float = 1e-3
 
     def __post_init__(self) -> None:
-        for name in ("step_m", "rate_hz", "reach_m", "timeout_s"):
+        for name in ("step_m", "rate_hz", "reach_m", "timeout_s", "progress_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {value}")
@@ -150,6 +154,7 @@ class TrajectoryController:
         self._index = 0
         self._ticks = 0
         self._ticks_on_goal = 0
+        self._closest_m = math.inf  # the tip's closest approach to the goal since progress
         self._length_m = 0.0
         self._last_m: np.ndarray | None = None
         self._running = self._done = self._aborted = False
@@ -195,6 +200,7 @@ class TrajectoryController:
                              "the workspace box; bring it inside first")
         self._goals, self._index = goals, 0
         self._ticks = self._ticks_on_goal = 0
+        self._closest_m = math.inf
         self._length_m, self._last_m = 0.0, tip_m
         self._running, self._done, self._aborted, self._fault = True, False, False, None
 
@@ -219,14 +225,18 @@ class TrajectoryController:
         self._last_m = tip_m
         while np.linalg.norm(self._goals[self._index] - tip_m) <= p.reach_m:
             self._index += 1
-            self._ticks_on_goal = 0
+            self._ticks_on_goal, self._closest_m = 0, math.inf
             if self._index == len(self._goals):
                 self._running, self._done = False, True
                 return False
         goal = self._goals[self._index]
+        distance_m = float(np.linalg.norm(goal - tip_m))
+        if distance_m <= self._closest_m - p.progress_m:  # progress: the clock starts again
+            self._ticks_on_goal, self._closest_m = 0, distance_m
         if self._ticks_on_goal >= p.timeout_ticks:
             return self._stop(f"{self._describe(self._index)} not reached within {p.timeout_s} s "
-                              f"(tip {1e3 * np.linalg.norm(goal - tip_m):.1f} mm away)")
+                              f"of the tip's last {1e3 * p.progress_m:g} mm towards it (tip "
+                              f"{1e3 * distance_m:.1f} mm away)")
         setpoint = step_towards(tip_m, goal, p.step_m)
         if not p.in_workspace(setpoint):
             return self._stop(f"setpoint {np.round(1e3 * setpoint, 2).tolist()} mm would "

@@ -30,7 +30,7 @@ def test_params_validate():
     for bad in ({"step_m": 0.0}, {"rate_hz": -1.0}, {"reach_m": math.nan},
                 {"probe_depth_m": -1e-3}, {"gravity_base": (0.0, 0.0, -2.0)},
                 {"workspace_min_m": (0.0, 0.0, 0.0), "workspace_max_m": (0.1, 0.1, 0.0)},
-                {"timeout_s": 0.0}):
+                {"timeout_s": 0.0}, {"progress_m": 0.0}):
         with pytest.raises(ValueError):
             ControlParams(**bad)
     assert ControlParams().period_s == pytest.approx(0.01)
@@ -164,6 +164,30 @@ def test_a_stuck_arm_times_out_and_holds():
     assert arm.calls[-1] == ("hold", None)
     assert "not reached within 0.2 s" in controller.fault and "waypoint 0" in controller.fault
     assert not controller.done and not controller.tick() and len(arm.calls) == 21
+
+
+def test_a_slow_arm_that_keeps_coming_closer_does_not_time_out():
+    # An arm that covers a tenth of each step (a PID trailing its setpoint) takes ~10x the
+    # kinematic time, longer than the timeout, over the first 25 mm leg; it is not stuck.
+    arm = FakeArm(lag=0.1)
+    controller = TrajectoryController(arm, ControlParams(timeout_s=0.5))
+    far = HOME_M + np.array([[0.025, 0.0, 0.0], [0.025, 0.005, 0.0]])
+    controller.start(far)
+    ticks = run(controller)
+    assert controller.done and controller.fault is None
+    assert ticks * controller.params.period_s > 2 * controller.params.timeout_s
+
+
+def test_an_arm_that_stops_halfway_times_out_from_where_it_stopped():
+    arm = FakeArm(lag=1.0)
+    controller = TrajectoryController(arm, ControlParams(timeout_s=0.3, probe=False))
+    controller.start(HOME_M + np.array([[0.03, 0.0, 0.0], [0.03, 0.01, 0.0]]))
+    for _ in range(20):  # 15 mm of the 30 mm leg
+        assert controller.tick()
+    arm.lag = 0.0  # blocked from here on
+    ticks = run(controller)
+    assert ticks == 30 and "not reached within 0.3 s" in controller.fault
+    assert "waypoint 0" in controller.fault and "15.0 mm away" in controller.fault
 
 
 def test_an_arm_that_leaves_enabled_faults_the_controller():
