@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import secrets
 import shutil
 import signal
 import socket
@@ -85,7 +86,12 @@ class Cluster:
         (root / "hide").mkdir()
         (root / "hide" / "sitecustomize.py").write_text(HIDE)
         (root / "run").mkdir()
-        base = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "PYTHONPATH")}
+        # Ray 2.61 authenticates every node and driver by a shared token (RAY_AUTH_MODE is
+        # "token" unless set otherwise): the cluster's own, in its folder, not ~/.ray's.
+        (root / "auth_token").write_text(secrets.token_hex(32))
+        base = {k: v for k, v in os.environ.items()
+                if k not in ("RAY_ADDRESS", "PYTHONPATH", "RAY_AUTH_TOKEN", "RAY_AUTH_MODE")}
+        base["RAY_AUTH_TOKEN_PATH"] = str(root / "auth_token")
         self.node_env = {**base, "PYTHONPATH": str(root / "hide")}
         self.sweep_env = base
 
