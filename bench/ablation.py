@@ -46,6 +46,8 @@ def steps() -> list[tuple[str, PipelineConfig]]:
         add(f"+ {default.observation} evidence", observation=default.observation,
             observation_params=default.observation_params)
     add("+ flow beside moving instruments checked", instruments=default.instruments)
+    add("+ the scope's black frame: beside it unobserved, in it no blood, as the view moves",
+        border=default.border)
     assert out[-1][1] == default, "the steps must end at the default config"
     return out
 

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.age import AgeParams, accumulate, pick_points
+from core.border import BorderParams, border_margin, scope_border
 from core.egomotion import (
     IDENTITY,
     Background,
@@ -104,6 +105,7 @@ class PipelineConfig:
     observation_params: ObservationParams = field(default_factory=ObservationParams)
     motion: MotionParams = field(default_factory=MotionParams)  # beyond the paper
     instruments: InstrumentParams = field(default_factory=InstrumentParams)  # beyond the paper
+    border: BorderParams = field(default_factory=BorderParams)  # beyond the paper
     region: RegionParams = field(default_factory=RegionParams)
     age: AgeParams = field(default_factory=AgeParams)
     planner: PlannerParams = field(default_factory=PlannerParams)
@@ -157,7 +159,8 @@ class PipelineConfig:
         return cls(flow=flow, flow_params=None, work_width=None, flow_scale=0.25,
                    min_texture=0.0, hmm=HMMParams(), observation="threshold",
                    motion=MotionParams(enabled=False),
-                   instruments=InstrumentParams(enabled=False), region=RegionParams(),
+                   instruments=InstrumentParams(enabled=False),
+                   border=BorderParams(enabled=False), region=RegionParams(),
                    age=AgeParams(), planner=PlannerParams())
 
     @classmethod
@@ -315,6 +318,13 @@ class Pipeline:
         if cfg.min_texture > 0 or self._observer is not None:
             texture = texture_strength(self._frames[-1])
         flow, background, observed = self._compensate(raw_flow, texture, hidden)
+        border = None
+        if background.moving and cfg.border.enabled:
+            # The scope's frame stays put as the view moves: beside it the flow is its
+            # stillness, which against the tissue's motion reads as flow; the tissue there
+            # is unobserved, and the frame itself holds no blood (core.border).
+            border = scope_border(colour, cfg.border)
+            observed &= ~(border | border_margin(border, cfg.border))
         smeared = self._smeared(raw_flow, background, hidden) if observed.any() else None
         tic = _lap(timings, "motion", tic)
         if self._observer is None:
@@ -341,6 +351,8 @@ class Pipeline:
             prob = self._filter.step(z, observed)
         else:
             prob = self._filter.step_soft(*evidence, observed)
+        if border is not None and border.any():
+            prob[border] = cfg.hmm.p_initial  # the filter's own state: carried next frame
         tic = _lap(timings, "hmm", tic)
         region = blood_region(prob, cfg.region, hidden)
         tic = _lap(timings, "region", tic)
