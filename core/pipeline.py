@@ -79,8 +79,9 @@ class PipelineConfig:
     docs/algorithm.md. In short: DIS at the working resolution itself, gamma_o 0.2, a
     texture gate, a working grid of a fixed width in pixels (not a fraction of the input),
     the tissue's own motion removed from the flow (core.egomotion), instruments found in
-    the image (core.instruments) counted as unobserved, and the HMM's evidence from a
-    learned observation model (core.observation) in place of the threshold.
+    the image (core.instruments) counted as unobserved, the HMM's evidence from a
+    learned observation model (core.observation) in place of the threshold, and, while
+    the view moves, the scope's black frame kept from reading as flow (core.border).
     """
 
     flow: str = "dis"  # flow backend, one of core.flow.FLOW_BACKENDS

@@ -3,6 +3,7 @@ read back with rosbags, value for value; replayed as a source; and never in the 
 
 from __future__ import annotations
 
+import bisect
 import json
 import threading
 import time
@@ -108,11 +109,18 @@ def test_serve_record_writes_each_trial_as_a_bag_that_replays(tmp_path):
     kinds = [json.loads(m.data)["kind"] for _, m in topics["/clearfield/events"]]
     assert kinds[0] == "trial_started" and {"proposal", "approve", "executed"} <= set(kinds)
     assert kinds[-1] == "done"
-    # The tip moved where the arm was told: commanded and measured agree to a tenth of mm
-    # at the end (the simulated arm has no lag by default).
-    last_m = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z]
-                       for _, m in (measured[-1], topics["/PSM1/setpoint_cp"][-1])])
-    assert np.linalg.norm(last_m[0] - last_m[1]) < 1e-4
+    # The tip moved where the arm was told: each setpoint and the measured pose after it
+    # agree to a tenth of a mm (the simulated arm has no lag by default). The trial is
+    # stopped at any tick, so the last setpoint may have none after it.
+    def xyz(message):
+        return np.array([message.pose.position.x, message.pose.position.y,
+                         message.pose.position.z])
+
+    setpoints = topics["/PSM1/setpoint_cp"]
+    after = [bisect.bisect_right(stamps, s) for s, _ in setpoints]
+    gaps = [np.linalg.norm(xyz(m) - xyz(measured[k][1]))
+            for (_, m), k in zip(setpoints, after, strict=True) if k < len(measured)]
+    assert len(gaps) > 10 and max(gaps) < 1e-4, (len(gaps), max(gaps, default=None))
     overlay = list(VideoSource(folder / "overlay.mp4"))
     first = images[0][1]
     assert len(overlay) == len(images) and overlay[0].shape == (first.height, first.width, 3)
