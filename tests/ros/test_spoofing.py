@@ -231,9 +231,13 @@ def test_serve_holds_and_fails_the_trial_on_a_spoofed_pose(roscore, ral, tmp_pat
               + (f"{1000 * (new[0][1] - went_unix):.0f} ms after it: {new[0][0]}" if new
                  else "none since") + f"; earlier loop_faults: {faults_before}")
         assert trial["status"] == "failed", trial
+        # The trial's error names the spoofer; so does the loop's fault event, where the
+        # guard's error reached the loop's own arm read (a hold with its cause). Where it
+        # reached another read of the tick first, the tick failed: the arm held, then the
+        # trial ended with the error (app.supervision.pacing `_fail`) and no loop_fault.
         texts = [trial["error"]]
         if not faults_before:  # executing still (a busy machine can fault on a late tick)
-            texts.append(new[0][0])
+            texts += [reason for reason, _ in new[:1]]
         for text in texts:
             assert "/PSM1/measured_cp" in text and spoofer.named_in(text) and SIM in text, text
         assert setup.api.get(f"/api/proposals/{pid}").json()["status"] == "interrupted"
