@@ -7,11 +7,26 @@ import hashlib
 import os
 import random
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from app.ros.ral2 import Ral2, loopback_config
 from tests.app.conftest import wait_for as wait_until  # noqa: F401 - the ROS 2 tests' wait
+
+MSG_DIR = Path(__file__).resolve().parents[2] / "app" / "ros" / "msg"
+
+
+@pytest.fixture(scope="session")
+def store():
+    """rosbags' Jazzy store, a fresh instance (not app.ros.dds_types'), with crtk_msgs: the
+    decoder the wire tests check ClearField's traffic against."""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    for name in ("OperatingState", "StringStamped"):
+        store.register(get_types_from_msg((MSG_DIR / f"{name}.msg").read_text(),
+                                          f"crtk_msgs/msg/{name}"))
+    return store
 
 
 @pytest.fixture(scope="session")

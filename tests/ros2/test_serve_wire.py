@@ -21,12 +21,10 @@ import collections
 import math
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 from cyclonedds.qos import Policy
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from app.ros.dds_types import dds_type_name, message_type, type_hash
 from app.ros.ral2 import _QOS_LOCK, _delete, _qos, profile_for
@@ -37,7 +35,6 @@ from tests.ros2.test_serve_ros2 import Setup
 
 pytestmark = pytest.mark.slow
 
-MSG_DIR = Path(__file__).resolve().parents[2] / "app" / "ros" / "msg"
 POSE = "geometry_msgs/msg/PoseStamped"
 # Every topic ClearField's arm client and valve write (app/ros/crtk.py CrtkArm,
 # app/ros/devices.py RosValve, as app/ros/session.py makes them for /PSM1), and its type.
@@ -56,16 +53,6 @@ CHECK_STEP_M = 0.0005  # robot check's own servo_cp step (app/ros/check.py STEP_
 # may hold by itself first, on a stalled frame, and that execution is retried).
 SERVO_TAKEN = 60
 ATTEMPTS = 4
-
-
-@pytest.fixture(scope="module")
-def store():
-    """rosbags' Jazzy store, a fresh instance (not app.ros.dds_types'), with crtk_msgs."""
-    store = get_typestore(Stores.ROS2_JAZZY)
-    for name in ("OperatingState", "StringStamped"):
-        store.register(get_types_from_msg((MSG_DIR / f"{name}.msg").read_text(),
-                                          f"crtk_msgs/msg/{name}"))
-    return store
 
 
 class Wire:

@@ -13,11 +13,9 @@ import collections
 import json
 import math
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from app.ros.dds_types import dds_type_name, message_type, type_hash
 from tests.ros2.conftest import wait_until
@@ -25,7 +23,6 @@ from tests.ros2.simros import SimRos2
 
 pytestmark = pytest.mark.slow
 
-MSG_DIR = Path(__file__).resolve().parents[2] / "app" / "ros" / "msg"
 # Every topic the simulator publishes, and its type (app/ros/sim_node.py).
 TOPICS = {
     "/PSM1/operating_state": "crtk_msgs/msg/OperatingState",
@@ -40,16 +37,6 @@ TOPICS = {
     "/clearfield_sim/ground_truth": "std_msgs/msg/String",
 }
 KEPT = 12  # messages kept a topic (two eyes of 320x240 bgr8: 2.8 MB)
-
-
-@pytest.fixture(scope="module")
-def store():
-    """rosbags' Jazzy store, a fresh instance (not app.ros.dds_types'), with crtk_msgs."""
-    store = get_typestore(Stores.ROS2_JAZZY)
-    for name in ("OperatingState", "StringStamped"):
-        store.register(get_types_from_msg((MSG_DIR / f"{name}.msg").read_text(),
-                                          f"crtk_msgs/msg/{name}"))
-    return store
 
 
 def stamp_s(message) -> float:

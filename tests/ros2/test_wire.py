@@ -9,28 +9,12 @@ rosbags decodes in Cyclone to them, and both give the same bytes.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
 from rosbags.interfaces import Nodetype
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from app.ros.dds_types import CLEARFIELD_TYPES, message_type
-
-MSG_DIR = Path(__file__).resolve().parents[2] / "app" / "ros" / "msg"
-
-
-@pytest.fixture(scope="module")
-def store():
-    """rosbags' Jazzy store, a fresh instance (not app.ros.dds_types'), with crtk_msgs."""
-    store = get_typestore(Stores.ROS2_JAZZY)
-    store.register(get_types_from_msg((MSG_DIR / "OperatingState.msg").read_text(),
-                                      "crtk_msgs/msg/OperatingState"))
-    store.register(get_types_from_msg((MSG_DIR / "StringStamped.msg").read_text(),
-                                      "crtk_msgs/msg/StringStamped"))
-    return store
-
 
 HEADER = {"stamp": {"sec": 1_797_000_123, "nanosec": 999_999_999}, "frame_id": "PSM1_base"}
 MESSAGES = {
