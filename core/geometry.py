@@ -68,6 +68,15 @@ class CameraModel:
         """(height, width): the shape of an image or depth map from this camera."""
         return self.height, self.width
 
+    def resized(self, width: int, height: int) -> CameraModel:
+        """This camera's image resized to width x height (cv2.resize's pixel centres: a
+        pixel's centre c maps to (c + 0.5) * scale - 0.5)."""
+        sx, sy = width / self.width, height / self.height
+        K = np.array(self.K, float)
+        K[0, 0], K[0, 1], K[1, 1] = K[0, 0] * sx, K[0, 1] * sx, K[1, 1] * sy
+        K[0, 2], K[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
+        return CameraModel(K, width, height)
+
 
 def _check_transform(T: np.ndarray) -> NDArray[np.float64]:
     T = np.asarray(T, dtype=np.float64)

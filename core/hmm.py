@@ -163,7 +163,8 @@ class HMMFilter:
         self.prob = None
 
     def step(self, z: np.ndarray, observed: np.ndarray | None = None) -> np.ndarray:
-        """Fuse one frame of detections; returns the new float32 (h, w) posterior.
+        """Fuse one frame of detections; returns the new float32 (h, w) posterior, the
+        filter's own state `prob` (not a copy).
 
         Args:
             z: bool (h, w) detections.

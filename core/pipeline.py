@@ -353,7 +353,9 @@ class Pipeline:
         else:
             prob = self._filter.step_soft(*evidence, observed)
         if border is not None and border.any():
-            prob[border] = cfg.hmm.p_initial  # the filter's own state: carried next frame
+            # prob is the filter's state itself (HMMFilter.prob, as step returns it), so the
+            # prior carries to the next frame.
+            prob[border] = cfg.hmm.p_initial
         tic = _lap(timings, "hmm", tic)
         region = blood_region(prob, cfg.region, hidden)
         tic = _lap(timings, "region", tic)

@@ -204,11 +204,7 @@ class StereoDepth(DepthSource):
             if width < 16 or height < 16 or width > camera.width or height > camera.height:
                 raise ValueError(f"work_size must be at least 16x16 px and at most the "
                                  f"camera's {camera.width}x{camera.height}, got {work_size}")
-            sx, sy = width / camera.width, height / camera.height
-            K = np.array(camera.K, float)
-            K[0, 0], K[0, 1], K[1, 1] = K[0, 0] * sx, K[0, 1] * sx, K[1, 1] * sy
-            K[0, 2], K[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
-            self.matcher_camera = CameraModel(K, width, height)
+            self.matcher_camera = camera.resized(width, height)
         fb = self.matcher_camera.K[0, 0] * baseline_mm
         self.min_disparity = max(0, int(math.floor(fb / max_depth_mm)) - 1)
         span = math.ceil(fb / min_depth_mm) + 1 - self.min_disparity

@@ -205,3 +205,21 @@ def test_stereo_depth_rejects_bad_input():
         stereo_depth(image, image, CAMERA, 5.0, num_disparities=40)
     with pytest.raises(ValueError):
         stereo_depth(image, image[:240], CAMERA, 5.0)
+
+
+def test_a_resized_camera_sees_each_point_where_the_resized_image_shows_it():
+    """cv2.resize's pixel centres: the centre of input pixel c lands at (c + 0.5) s - 0.5."""
+    from core.geometry import CameraModel
+
+    big = CameraModel(np.array([[1400.0, 0.0, 959.5], [0.0, 1400.0, 539.5], [0, 0, 1]]),
+                      1920, 1080)
+    small = big.resized(640, 480)
+    assert (small.width, small.height) == (640, 480)
+    point = np.array([12.0, -7.0, 90.0])
+    col_big = big.K[0, 0] * point[0] / point[2] + big.K[0, 2]
+    row_big = big.K[1, 1] * point[1] / point[2] + big.K[1, 2]
+    col = small.K[0, 0] * point[0] / point[2] + small.K[0, 2]
+    row = small.K[1, 1] * point[1] / point[2] + small.K[1, 2]
+    assert col == pytest.approx((col_big + 0.5) / 3 - 0.5)
+    assert row == pytest.approx((row_big + 0.5) * 480 / 1080 - 0.5)
+    assert small.K[0, 2] == pytest.approx(319.5) and small.K[1, 2] == pytest.approx(239.5)
