@@ -100,7 +100,8 @@ def test_a_closed_loop_trial_over_ros(roscore, ral, tmp_path):
         assert approved, "no proposal came"
         assert trial["status"] in ("running", "done"), trial
         assert all(e["actor"] == "operator" for e in events if e["kind"] == "approve")
-        assert not [e for e in events if e["actor"] == "dead-man"]  # watched throughout
+        held = [e for e in events if e["actor"] == "dead-man"]
+        assert not held, _unwatched(held, setup)  # watched throughout
         if removed_pct < 95.0:
             pytest.fail(f"removed {removed_pct:.1f} %, not 95 %\n{_story(events)}\nstate: "
                         f"{json.dumps(api.get('/api/state').json())[:3000]}\nserver: "
@@ -113,6 +114,16 @@ def _story(events: list[dict]) -> str:
     """The trial's events, a line each: what a failed run's reader needs first."""
     return "\n".join(f"{e['time_s'] or 0.0:7.2f} s {e['kind']} {e['proposal_id'] or ''} "
                      f"{json.dumps(e['detail'])[:160]}" for e in events[-40:])
+
+
+def _unwatched(held: list[dict], setup) -> str:
+    """Why the dead-man held in a run that was watched: its events, how the test's own
+    dashboard ended (if it did), and what the server logged when it held."""
+    said = [line for line in setup.serve.log.read_text().splitlines()
+            if "dead-man" in line or "surgeon's dashboard" in line]
+    return (f"the dead-man held: {json.dumps(held)[:1000]}\nthe test's dashboard: "
+            f"{setup.dashboard.ended or 'still connected'}\nthe server said: "
+            + "\n".join(said[-10:]))
 
 
 def operator_dashboard(url: str):

@@ -17,7 +17,7 @@ import httpx
 import pytest
 
 from tests.ros.conftest import free_port
-from tests.ros.test_serve_ros import AUTH, TOKEN, _story, operator_dashboard
+from tests.ros.test_serve_ros import AUTH, TOKEN, _story, _unwatched, operator_dashboard
 from tests.ros2.conftest import wait_until
 from tests.ros2.simros import ROOT, SimRos2
 
@@ -190,7 +190,8 @@ def test_a_closed_loop_trial_over_ros_2(ros2_env, ral, tmp_path):
         assert approved, "no proposal came"
         assert trial["status"] in ("running", "done"), trial
         assert all(e["actor"] == "operator" for e in events if e["kind"] == "approve")
-        assert not [e for e in events if e["actor"] == "dead-man"]  # watched throughout
+        held = [e for e in events if e["actor"] == "dead-man"]
+        assert not held, _unwatched(held, setup)  # watched throughout
         if removed_pct < 95.0:
             pytest.fail(f"removed {removed_pct:.1f} %, not 95 %\n{_story(events)}\nstate: "
                         f"{json.dumps(api.get('/api/state').json())[:3000]}\nserver: "
