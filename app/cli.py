@@ -159,6 +159,10 @@ def cmd_sim_composite(args: argparse.Namespace) -> int:
     print(f"{args.clip.name}: {n} frames of {w}x{h}, bleeding from frame "
           f"{composite.start_frame}, blood on {100 * composite.masks[-1].mean():.1f} % of the "
           f"last, in {args.out} (composite.mp4, truth.npz, ground_truth.npz, composite.json)")
+    if composite.cut_at is not None:
+        print(f"  ended at frame {composite.cut_at} of {composite.clip_frames}: the view's "
+              f"motion to it from the frame before cannot be measured (a cut, or stills too "
+              f"far apart), so the blood cannot be carried on")
     return 0
 
 
@@ -201,6 +205,8 @@ def cmd_bench_detect(args: argparse.Namespace) -> int:
              else f"{result['frames']} frames a scene at 640x480")
     print(f"Detection IoU, {where}, preset {args.preset}, {result['seconds']:.0f} s")
     print(table(result["rows"]))
+    for why in result.get("skipped", {}).values():
+        print(f"not scored: {why}")
     if args.plot:
         box_plot(result, args.plot)
         print(f"box plot: {args.plot}")
@@ -263,9 +269,13 @@ def cmd_bench_real(args: argparse.Namespace) -> int:
           f"{limit} ({result['seconds']:.0f} s)")
     print(table(result["rows"]))
     if args.composite:
-        ious = [r["composite_iou"] for r in result["rows"]]
+        ious = [r["composite_iou"] for r in result["rows"] if r["composite_iou"] is not None]
         print(f"composite: a simulated bleed on at most 120 frames a clip, mean IoU over "
-              f"frames; over the clips {np.mean(ious):.3f}")
+              f"frames; over the {len(ious)} clips scored "
+              + (f"{np.mean(ious):.3f}" if ious else "-"))
+        for r in result["rows"]:
+            if r.get("composite_unscored"):
+                print(f"  {r['clip']}: {r['composite_unscored']}")
     if sheets is not None:
         print(f"contact sheets: {sheets}/")
     if args.json:

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from app.lab.composite_bench import composite_clip, read_frames, score_composite
+from app.lab.composite_bench import composite_clip, read_frames, score_composite, unscored
 from app.lab.detect_bench import ALL_SCENES, BENCH_FRAMES, scene_frames
 from app.lab.evaluation import score_stream
 from app.lab.real_bench import NO_FLOWING_BLOOD, SHARED_REAL, find_clips
@@ -76,7 +76,7 @@ def run(out=None) -> dict:
     clips_real = find_clips([SHARED_REAL]) if SHARED_REAL.is_dir() else []
     negatives = {p.name: read_frames(p, REAL_FLAG_FRAMES)[0] for p in clips_real
                  if p.name in NO_FLOWING_BLOOD}
-    composites = [composite_clip(p)[0] for p in clips_real]
+    composites = [c for c in (composite_clip(p)[0] for p in clips_real) if unscored(c) is None]
     clips = [make_clip(ClipSpec(name, seed=SEED)) for name in CLIP_NAMES]
     clip_streams = [(list(c.frames), dict(enumerate(c.masks))) for c in clips]
     scenes = {name: scene_frames(name, BENCH_FRAMES) for name in ALL_SCENES}

@@ -6,7 +6,9 @@ frame (a tilt, so the front runs downhill across the view, and bumps), its blood
 renderer's colour model (sim.appearance: Beer-Lambert, darker where deeper, a surface texture
 carried by the flow, wet sheen and glints). The blood is fixed to the tissue: the clip's own
 frame-to-frame motion (a similarity from tracked corners, RANSAC, accumulated) carries the
-blood layer from the first frame's pixels into every later frame. The scope's black border,
+blood layer from the first frame's pixels into every later frame; where a step's motion
+cannot be measured (a cut, or sampled stills too far apart), nothing says where the tissue
+went, and the composite ends there (`CompositeConfig.end_at_cut`). The scope's black border,
 very dark pixels and grey instruments (cheaply found: large unsaturated regions) are never
 blood; they hide it. The truth is exact for the picture made: blood deeper than
 sim.render.BLOOD_EPS_MM where nothing hides it, as in sim.render and sim.scope.
@@ -29,7 +31,7 @@ from sim.fluid import FluidParams, FluidSim, Source
 from sim.render import BLOOD_EPS_MM, OPAQUE_MM
 
 __all__ = ["Composite", "CompositeConfig", "border_mask", "composite_bleed", "estimate_motion",
-           "instrument_mask"]
+           "instrument_mask", "measure_motion"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,12 @@ class CompositeConfig:
         noise_sigma: sensor noise (grey levels) added where blood is drawn.
         flowing_px: blood whose own image motion exceeds this (px/frame, in the clip's
             frames) is `Composite.flowing`; sim.scope's MovingScope.flowing_px.
+        end_at_cut: with the view's motion estimated (no `camera` given), end the composite
+            before the first frame whose step from the one before cannot be measured
+            (`measure_motion`): blood fixed to the tissue cannot be carried into a view that
+            nothing connects to the last (at least 2 frames are kept). False carries it on
+            as if the view had not moved, which pastes a stream onto unrelated tissue (the
+            shipped observation weights were trained so, `app.lab.train_observation`).
     """
 
     start_fraction: float = 0.1
@@ -66,6 +74,7 @@ class CompositeConfig:
     instruments: bool = True
     noise_sigma: float = 1.5
     flowing_px: float = 0.05
+    end_at_cut: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.start_fraction < 1.0:
@@ -95,6 +104,9 @@ class Composite:
         start_frame: the first frame of the bleed.
         source_rc: (row, col) of the source in the first frame's pixels.
         slope: the heightfield's tilt (mm per mm) and downhill direction (row, col), unit.
+        cut_at: the clip's frame at which the composite ended, since the step to it could
+            not be measured (`CompositeConfig.end_at_cut`); None: every frame given is in it.
+        clip_frames: how many frames were given (T where nothing was cut).
     """
 
     frames: np.ndarray
@@ -105,6 +117,8 @@ class Composite:
     start_frame: int
     source_rc: tuple[float, float]
     slope: tuple[float, tuple[float, float]]
+    cut_at: int | None = None
+    clip_frames: int = 0
 
 
 def _check_frames(frames: Sequence[np.ndarray]) -> tuple[int, int]:
@@ -162,16 +176,27 @@ def _hidden(frame: np.ndarray, border: np.ndarray, config: CompositeConfig) -> n
 
 def estimate_motion(frames: Sequence[np.ndarray], hidden: Sequence[np.ndarray] | None = None,
                     ) -> np.ndarray:
-    """The view's motion: (T, 2, 3) affines from the first frame's pixels (x, y) to frame t's.
+    """The view's motion: (T, 2, 3) affines from the first frame's pixels (x, y) to frame t's
+    (`measure_motion`'s, a step it could not measure taken as no motion)."""
+    return measure_motion(frames, hidden)[0]
+
+
+def measure_motion(frames: Sequence[np.ndarray], hidden: Sequence[np.ndarray] | None = None,
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The view's motion and where it was measured: ((T, 2, 3) affines from the first frame's
+    pixels (x, y) to frame t's, (T,) bool: whether the step from frame t-1 to t was measured,
+    True for frame 0).
 
     Frame to frame, corners of frame t-1 (outside `hidden`, eroded) are tracked into frame t
     (pyramidal Lucas-Kanade, checked backwards) and a similarity fitted with RANSAC; the steps
-    are chained. A step with under 12 inliers counts as no motion.
+    are chained. A step with under 12 inliers is not measured and counts as no motion.
     """
     h, w = frames[0].shape[:2]
     side = min(h, w)
     out = np.zeros((len(frames), 2, 3))
     out[0] = np.eye(2, 3)
+    measured = np.zeros(len(frames), bool)
+    measured[0] = True
     total = np.eye(3)
     grey_prev = cv2.cvtColor(frames[0], cv2.COLOR_BGR2GRAY)
     kernel = np.ones((9, 9), np.uint8)
@@ -196,10 +221,11 @@ def estimate_motion(frames: Sequence[np.ndarray], hidden: Sequence[np.ndarray] |
                     ransacReprojThreshold=max(1.0, side / 240), maxIters=2000, confidence=0.995)
                 if m is not None and inliers is not None and inliers.sum() >= 12:
                     step = np.vstack([m, [0.0, 0.0, 1.0]])
+                    measured[t] = True
         total = step @ total
         out[t] = total[:2]
         grey_prev = grey
-    return out
+    return out, measured
 
 
 def _terrain(rng: np.random.Generator, shape: tuple[int, int], config: CompositeConfig,
@@ -247,8 +273,9 @@ def composite_bleed(frames: Sequence[np.ndarray], seed: int = 0, fps: float = 30
         seed: draws the heightfield, the source and the blood's surface texture.
         fps: the clip's frame rate; the blood advances 1/fps a frame.
         config: how the bleed is laid (CompositeConfig()).
-        camera: (T, 2, 3) the view's motion as `Composite.camera` means it; None estimates it
-            from the frames (estimate_motion).
+        camera: (T, 2, 3) the view's motion as `Composite.camera` means it; None measures it
+            from the frames (measure_motion), and with `config.end_at_cut` the composite ends
+            before the first step it could not measure.
 
     Returns:
         The Composite: frames, truth, flowing, hidden, camera.
@@ -264,8 +291,13 @@ def composite_bleed(frames: Sequence[np.ndarray], seed: int = 0, fps: float = 30
     rng = np.random.default_rng([seed, 61])
     border = border_mask(frames, config.dark_level)
     hidden = np.stack([_hidden(f, border, config) for f in frames])
+    given, cut_at = n, None
     if camera is None:
-        camera = estimate_motion(frames, hidden)
+        camera, measured = measure_motion(frames, hidden)
+        if config.end_at_cut and not measured.all():
+            cut_at = int(np.argmin(measured))  # the first step not measured
+            n = max(2, cut_at)
+            frames, hidden, camera = frames[:n], hidden[:n], camera[:n]
     camera = np.asarray(camera, np.float64)
     if camera.shape != (n, 2, 3):
         raise ValueError(f"camera must be ({n}, 2, 3), got {camera.shape}")
@@ -332,7 +364,7 @@ def composite_bleed(frames: Sequence[np.ndarray], seed: int = 0, fps: float = 30
         masks[t], flowing[t] = present, moving
     return Composite(out_frames, masks, flowing, hidden, camera, start,
                      (float(source_px[0]), float(source_px[1])),
-                     (slope, (float(downhill[0]), float(downhill[1]))))
+                     (slope, (float(downhill[0]), float(downhill[1]))), cut_at, given)
 
 
 def _draw(frame: np.ndarray, h: np.ndarray, wave: np.ndarray, glint: np.ndarray,

@@ -6,6 +6,11 @@ alike, scores the same picture), and the default detector (`Pipeline(PipelineCon
 over it: the IoU of its region `FrameResult.mask` against the truth, per frame and averaged
 over every frame as `bench detect` does (frames before the bleed count: an empty truth and an
 empty detection agree), and the share of the frame outside the truth that it flags.
+
+The composite ends where the clip's view motion cannot be measured (sim.composite's
+`end_at_cut`: a cut, or sampled stills too far apart); one left shorter than
+MIN_COMPOSITE_FRAMES is not scored (`unscored` says why): no flowing blood can be drawn on
+such a clip, nor seen by a detector that needs time.
 """
 
 from __future__ import annotations
@@ -22,11 +27,15 @@ from app.io.video import InputError, VideoSource, VideoWriter
 from core import Pipeline, PipelineConfig, iou
 from sim.composite import Composite, CompositeConfig, composite_bleed
 
-__all__ = ["MAX_WIDTH_PX", "REAL_FRAMES", "clip_seed", "composite_clip", "read_frames",
-           "score_composite", "write_composite"]
+__all__ = ["MAX_WIDTH_PX", "MIN_COMPOSITE_FRAMES", "REAL_FRAMES", "clip_seed", "composite_clip",
+           "read_frames", "score_composite", "unscored", "write_composite"]
 
 REAL_FRAMES = 120  # frames of a clip composited and scored (the first ones)
 MAX_WIDTH_PX = 640  # clips wider than this are scaled down first (the detector works at 160)
+# The fewest connected frames a composite is scored on: the shortest clip that is video
+# (the 2 Hz stills' 20); the bleed starts at a tenth of them, and the detector's filter
+# needs frames to see it flow.
+MIN_COMPOSITE_FRAMES = 20
 
 
 def read_frames(path: Path, frames: int = REAL_FRAMES, max_width_px: int = MAX_WIDTH_PX
@@ -62,6 +71,18 @@ def composite_clip(path: Path, seed: int | None = None, frames: int = REAL_FRAME
     images, fps = read_frames(path, frames)
     seed = clip_seed(path) if seed is None else seed
     return composite_bleed(images, seed=seed, fps=fps, config=config), fps
+
+
+def unscored(composite: Composite) -> str | None:
+    """Why a composite is not scored (None: it is): its clip's view could not be followed
+    for MIN_COMPOSITE_FRAMES frames."""
+    n = len(composite.frames)
+    if composite.cut_at is None or n >= MIN_COMPOSITE_FRAMES:
+        return None
+    k = composite.cut_at
+    return (f"not video: the view's motion from frame {k - 1} to frame {k} cannot be measured "
+            f"(a cut, or stills too far apart), so only {k} of its {composite.clip_frames} "
+            f"frames are connected, fewer than the {MIN_COMPOSITE_FRAMES} a composite needs")
 
 
 def score_composite(composite: Composite, config: PipelineConfig | None = None,
@@ -113,6 +134,7 @@ def write_composite(composite: Composite, fps: float, out_dir: Path) -> None:
     slope, downhill = composite.slope
     (out_dir / "composite.json").write_text(json.dumps({
         "frames": n, "fps": fps, "start_frame": composite.start_frame,
+        "cut_at": composite.cut_at, "clip_frames": composite.clip_frames,
         "source_rc_px": composite.source_rc, "slope": slope, "downhill_rc": downhill,
         "width": int(composite.frames.shape[2]), "height": int(composite.frames.shape[1])},
         indent=1))

@@ -15,7 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from app.lab.composite_bench import REAL_FRAMES, clip_seed, composite_clip
+from app.lab.composite_bench import REAL_FRAMES, clip_seed, composite_clip, unscored
 from app.lab.evaluation import METHODS, score_stream
 from app.lab.executor import Task, execute
 from app.lab.params import SpecError, configure
@@ -141,6 +141,11 @@ def _composite_source(composite: Composite, config: CompositeConfig | None = Non
     return error
 
 
+class NotScored(ValueError):
+    """A `real:` scene whose clip is not video: no composite is scored on it
+    (app.lab.composite_bench.unscored)."""
+
+
 def scene_stream(scene: str, frames: int = BENCH_FRAMES, variant: int = 0
                  ) -> tuple[list[np.ndarray], dict[int, np.ndarray], SourceError]:
     """scene_frames' sequence and where its true bleeding source is, frame by frame."""
@@ -148,6 +153,9 @@ def scene_stream(scene: str, frames: int = BENCH_FRAMES, variant: int = 0
         path = _real_clip(scene)
         composite, _ = composite_clip(path, clip_seed(path) + 100 * variant,
                                       frames=min(frames, REAL_FRAMES))
+        reason = unscored(composite)
+        if reason is not None:
+            raise NotScored(f"{scene}: {reason}")
         return (list(composite.frames), dict(enumerate(composite.masks)),
                 _composite_source(composite))
     seed = BENCH_SEEDS[scene] + 100 * variant
@@ -224,7 +232,8 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
     returns {"rows": [...], "per_frame": {...}}.
 
     `real:` scenes (real_scenes) are composites of `real_frames` frames (fewer where the
-    clip is shorter), in this process only.
+    clip is shorter), in this process only; one whose clip is not video is left out, its
+    reason in "skipped" ({scene: why}).
 
     Each row holds scene, flow, observation, method, mean_iou, median_iou and frames; a
     "pipeline" row also SOURCE_KEYS, how far its paths' end points lie from the scene's true
@@ -238,10 +247,18 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
         raise ValueError("the real composites run in this process; leave out --workers")
     done = None if workers is None else \
         _on_workers(config, flows, scenes, frames, observations, workers, on_step)
+    skipped: dict[str, str] = {}
     for scene in scenes:
         if done is None:
-            images, truth, locate = scene_stream(
-                scene, real_frames if scene.startswith(REAL_PREFIX) else frames)
+            try:
+                images, truth, locate = scene_stream(
+                    scene, real_frames if scene.startswith(REAL_PREFIX) else frames)
+            except NotScored as error:
+                skipped[scene] = str(error)
+                if on_step:
+                    for _ in range(len(flows) * len(observations)):
+                        on_step(f"{scene}: not scored")
+                continue
         for flow in flows:
             for observation in observations:
                 if done is None:
@@ -263,7 +280,7 @@ def run_detection_benchmark(flows: Sequence[str], config: PipelineConfig | None 
                 if on_step and done is None:
                     on_step(f"{scene}/{label}")
     return {"rows": rows, "per_frame": per_frame, "seconds": time.perf_counter() - tic,
-            "seeds": BENCH_SEEDS, "frames": frames}
+            "seeds": BENCH_SEEDS, "frames": frames, "skipped": skipped}
 
 
 def detect_config(params: dict, seed: int) -> tuple[str, int, PipelineConfig]:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from app.io.sources import VideoSource
-from app.lab.composite_bench import composite_clip, score_composite
+from app.lab.composite_bench import composite_clip, score_composite, unscored
 from app.lab.train_observation import assemble, collect, collect_real, fit
 from core import Pipeline, PipelineConfig
 from core.observation import ObservationParams, save_model
@@ -49,7 +49,8 @@ def flagged_over_clip(path: Path, config: PipelineConfig) -> dict:
 
 
 def _scores(path: Path, composite, config: PipelineConfig, negative: bool) -> dict:
-    row = {"composite_iou": score_composite(composite, config)["composite_iou"]}
+    row = {"composite_iou": None if unscored(composite) else
+           score_composite(composite, config)["composite_iou"]}
     if negative:
         row |= flagged_over_clip(path, config)
     return row
@@ -103,11 +104,15 @@ def run_leave_one_clip_out(clips: Sequence[Path], negatives: Sequence[str] = NO_
                    "default": _scores(clip, composite, PipelineConfig(), negative),
                    "held_out": _scores(clip, composite, held, negative)}
             rows.append(row)
-            say(f"{clip.name}: composite IoU {row['default']['composite_iou']:.3f} (default) "
-                f"-> {row['held_out']['composite_iou']:.3f} (trained without it)")
+            if row["default"]["composite_iou"] is None:
+                say(f"{clip.name}: composite not scored ({unscored(composite)})")
+            else:
+                say(f"{clip.name}: composite IoU {row['default']['composite_iou']:.3f} "
+                    f"(default) -> {row['held_out']['composite_iou']:.3f} (trained without it)")
     return {"rows": rows, "seconds": time.perf_counter() - tic, "seed": seed,
             "mean_composite_iou": {
-                k: float(np.mean([r[k]["composite_iou"] for r in rows]))
+                k: float(np.mean([r[k]["composite_iou"] for r in rows
+                                  if r[k]["composite_iou"] is not None]))
                 for k in ("default", "held_out")}}
 
 
@@ -123,8 +128,9 @@ def table(result: dict) -> str:
                     f"{d['frames_ready']} of {d['frames']} | {h['frames_ready']}")
         else:
             tail = "- | - | - | -"
-        lines.append(f"| `{row['clip']}` | {d['composite_iou']:.3f} | "
-                     f"{h['composite_iou']:.3f} | {tail} |")
+        iou = ("not video | not video" if d["composite_iou"] is None else
+               f"{d['composite_iou']:.3f} | {h['composite_iou']:.3f}")
+        lines.append(f"| `{row['clip']}` | {iou} | {tail} |")
     means = result["mean_composite_iou"]
     lines.append(f"| **mean** | **{means['default']:.3f}** | **{means['held_out']:.3f}** | "
                  f"| | | |")

@@ -196,7 +196,8 @@ def run_clip(path: Path, *, frames: int | None = None, sheet: Path | None = None
         on_frame: called with each frame's index once it is detected.
         composite: also score the default detector on the clip with a simulated bleed
             composited on (app.lab.composite_bench): the row's `composite_iou` and the
-            other `composite_*` fields, its per-frame IoU in per_frame["composite_iou"].
+            other `composite_*` fields, its per-frame IoU in per_frame["composite_iou"]; a
+            clip that is not video has `composite_iou` None and `composite_unscored`, why.
     """
     if decide not in DECISIONS:
         raise ValueError(f"decide must be one of {', '.join(DECISIONS)}, got {decide!r}")
@@ -257,11 +258,17 @@ def run_clip(path: Path, *, frames: int | None = None, sheet: Path | None = None
            "seconds": wall_s, "seconds_per_frame": wall_s / n,
            "per_frame": {"flagged": [round(v, 5) for v in flagged], "ready": ready}}
     if composite:
-        from app.lab.composite_bench import composite_clip, score_composite
+        from app.lab.composite_bench import composite_clip, score_composite, unscored
 
-        scored = score_composite(composite_clip(path)[0])
-        row["per_frame"]["composite_iou"] = scored.pop("per_frame")["iou"]
-        row.update(scored)
+        made = composite_clip(path)[0]
+        row["composite_cut_at"] = made.cut_at
+        row["composite_unscored"] = unscored(made)
+        if row["composite_unscored"] is None:
+            scored = score_composite(made)
+            row["per_frame"]["composite_iou"] = scored.pop("per_frame")["iou"]
+            row.update(scored)
+        else:
+            row["composite_iou"] = None
     if sheet is not None and thumbs:
         chosen = sorted(thumbs) if targets is not None else sheet_frames(n, tiles)
         header = (f"{path.name}: {n} frames at {fps:g} fps, flagged {100 * row['flagged_mean']:.1f}"
@@ -318,6 +325,7 @@ def table(rows: Sequence[dict]) -> str:
                 f"{r['seconds_per_frame']:.3f} |")
         if extra:
             line += (f" {r['composite_iou']:.3f} | {100 * r['composite_outside']:.1f} |"
-                     if "composite_iou" in r else " - | - |")
+                     if r.get("composite_iou") is not None else
+                     " not video | - |" if r.get("composite_unscored") else " - | - |")
         lines.append(line)
     return "\n".join(lines)

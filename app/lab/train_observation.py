@@ -180,6 +180,7 @@ def collect_real(clips: Sequence[Path], negatives: Sequence[Path] = (), seed: in
     drawn uniformly per clip, so that no clip outweighs the others.
     """
     from app.lab.composite_bench import clip_seed, composite_clip, read_frames
+    from sim.composite import CompositeConfig
 
     negative_names = {Path(n).name for n in negatives}
     out = {}
@@ -188,7 +189,10 @@ def collect_real(clips: Sequence[Path], negatives: Sequence[Path] = (), seed: in
         rng = np.random.default_rng([seed, zlib.crc32(path.name.encode())])
         parts = []
         for variant in REAL_VARIANTS:
-            composite, _ = composite_clip(path, clip_seed(path) + 100 * variant)
+            # Carried across cuts as the shipped weights were made (CompositeConfig's
+            # end_at_cut); the benchmark's composites end at a cut.
+            composite, _ = composite_clip(path, clip_seed(path) + 100 * variant,
+                                          config=CompositeConfig(end_at_cut=False))
             parts.append(_pipeline_features(zip(composite.frames, composite.flowing,
                                                 strict=True), rng, 0.25))
         if path.name in negative_names:

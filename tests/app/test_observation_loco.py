@@ -42,15 +42,16 @@ def test_each_clip_is_scored_by_a_model_that_never_saw_it(clips, tmp_path: Path)
     smoke, stills = rows[CLIPS[0]], rows[CLIPS[1]]
     assert smoke["negative"] and not stills["negative"]
     assert "flagged_mean_pct" in smoke["held_out"] and "flagged_mean_pct" not in stills["held_out"]
-    for row in rows.values():
-        for scores in (row["default"], row["held_out"]):
-            assert 0.0 <= scores["composite_iou"] <= 1.0
+    # The smoke clip's stills are not video: its composite is not scored (composite_bench).
+    assert smoke["default"]["composite_iou"] is smoke["held_out"]["composite_iou"] is None
+    for scores in (stills["default"], stills["held_out"]):
+        assert 0.0 <= scores["composite_iou"] <= 1.0
     # The default's share flagged is what the detector over the whole clip gives.
     again = flagged_over_clip(clips[0], PipelineConfig())
     assert again["frames"] == smoke["default"]["frames"] == 50
     assert again["flagged_mean_pct"] == pytest.approx(smoke["default"]["flagged_mean_pct"])
     assert result["mean_composite_iou"]["held_out"] == pytest.approx(
-        np.mean([r["held_out"]["composite_iou"] for r in rows.values()]))
+        stills["held_out"]["composite_iou"])
     text = table(result)
     assert all(f"`{name}`" in text for name in CLIPS) and "**mean**" in text
     assert any("compositing" in line for line in lines)

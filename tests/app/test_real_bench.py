@@ -180,13 +180,16 @@ def test_sheet_frames_spread():
 @pytest.mark.slow  # over 2.4 s: the full suite only (make check keeps the quick ones)
 def test_real_clip_with_a_composite_bleed(real_dir, tmp_path, capsys):
     """`bench real --composite`: the composite's figures beside the clip's, in the JSON and
-    in the table's last two columns, each consistent with its per-frame record."""
-    clip = "lap_smoke_nobleed_desmoke-lap_input9.avi"
+    in the table's last two columns, each consistent with its per-frame record; a clip of
+    sampled stills gets none, and the table and the summary say why."""
+    clip, stills = ("lap_blood_oozing_desmoke-lap_input16.avi",
+                    "lap_smoke_nobleed_desmoke-lap_input9.avi")
     out = tmp_path / "real.json"
-    code, text, err = run(["bench", "real", real_dir, f"--clips={clip}", "--frames", 8,
-                           "--composite", "--no-sheets", "--json", out], capsys)
+    code, text, err = run(["bench", "real", real_dir, f"--clips={clip}", f"--clips={stills}",
+                           "--frames", 8, "--composite", "--no-sheets", "--json", out], capsys)
     assert code == 0, err
-    row = json.loads(out.read_text())["rows"][0]
+    rows = {r["clip"]: r for r in json.loads(out.read_text())["rows"]}
+    row = rows[clip]
     ious = row["per_frame"]["composite_iou"]
     assert len(ious) == row["composite_frames"] > row["composite_start_frame"] >= 0
     assert all(0.0 <= v <= 1.0 for v in ious)
@@ -195,4 +198,20 @@ def test_real_clip_with_a_composite_bleed(real_dir, tmp_path, capsys):
     line = next(ln for ln in text.splitlines() if ln.startswith(f"| {clip} |"))
     cells = [c.strip() for c in line.strip("|").split("|")]
     assert cells[-2:] == [f"{row['composite_iou']:.3f}", f"{100 * row['composite_outside']:.1f}"]
+    skipped = rows[stills]
+    assert skipped["composite_iou"] is None and "not video" in skipped["composite_unscored"]
+    line = next(ln for ln in text.splitlines() if ln.startswith(f"| {stills} |"))
+    assert [c.strip() for c in line.strip("|").split("|")][-2:] == ["not video", "-"]
+    assert f"over the 1 clips scored {row['composite_iou']:.3f}" in text
+    assert f"{stills}: not video" in text
     assert "composite IoU" in text.splitlines()[1]
+
+
+def test_bench_detect_leaves_out_a_composite_that_is_not_video(real_dir):
+    """`bench detect --scenes real`: a clip of sampled stills is named as not scored, not
+    scored as if a bleed had flowed over it."""
+    from app.lab.detect_bench import REAL_PREFIX, run_detection_benchmark
+
+    scene = f"{REAL_PREFIX}lap_smoke_nobleed_desmoke-lap_input9"
+    result = run_detection_benchmark(["dis"], scenes=[scene], observations=("learned",))
+    assert result["rows"] == [] and "not video" in result["skipped"][scene]

@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from sim.appearance import tissue_colour
-from sim.composite import CompositeConfig, border_mask, composite_bleed, estimate_motion
+from sim.composite import (
+    CompositeConfig,
+    border_mask,
+    composite_bleed,
+    estimate_motion,
+    measure_motion,
+)
 from tests.samples import missing
 
 SHAPE = (120, 160)
@@ -109,6 +115,32 @@ def test_blood_moves_with_the_view(still, moving):
         assert abs(ra.mean() - rb.mean()) < 1.0 and abs(ca.mean() - cb.mean()) < 1.0, t
 
 
+def _with_a_cut(at: int) -> list[np.ndarray]:
+    """_frames(), from frame `at` on of another tissue: a cut no motion connects."""
+    frames = _frames()
+    other = cv2.flip(_canvas(), -1)[70:70 + SHAPE[0], 90:90 + SHAPE[1]]
+    return frames[:at] + [np.ascontiguousarray(other)] * (FRAMES - at)
+
+
+def test_a_cut_ends_the_composite():
+    """Blood is fixed to the tissue: where the next view cannot be connected to the last,
+    the composite ends, and says where; carried on (end_at_cut off) it would be pasted
+    onto tissue it never ran over."""
+    frames = _with_a_cut(16)
+    _, measured = measure_motion(frames)
+    assert measured[:16].all() and not measured[16]
+    cut = composite_bleed(frames, seed=3, config=CONFIG)
+    assert cut.cut_at == 16 and cut.clip_frames == FRAMES
+    assert cut.frames.shape[0] == cut.masks.shape[0] == cut.camera.shape[0] == 16
+    assert cut.start_frame == round(0.25 * 16) and cut.masks[-1].any()
+    whole = composite_bleed(_frames(), seed=3, config=CONFIG)
+    assert whole.cut_at is None and whole.clip_frames == FRAMES == len(whole.frames)
+    pasted = composite_bleed(frames, seed=3, config=CompositeConfig(
+        start_fraction=0.25, instruments=False, end_at_cut=False))
+    assert pasted.cut_at is None and len(pasted.frames) == FRAMES
+    assert pasted.masks[FRAMES - 1].any()  # the stream drawn on the unrelated view
+
+
 def test_a_known_camera_is_used_as_given(still):
     frames = _frames()
     camera = estimate_motion(frames)
@@ -128,28 +160,40 @@ def test_bad_input():
         CompositeConfig(start_fraction=1.0)
 
 
-REAL_CLIP = "lap_smoke_nobleed_desmoke-lap_input9.avi"
+REAL_CLIP = "lap_blood_oozing_desmoke-lap_input16.avi"  # 25 connected frames, then a jump
+STILLS_CLIP = "lap_smoke_nobleed_desmoke-lap_input9.avi"  # sampled stills: no two connected
 
 
 @pytest.mark.slow  # over 2.4 s: the full suite only (make check keeps the quick ones)
 def test_on_a_real_clip(tmp_path):
-    """A real clip (smoke, instruments, a moving view, 256x256): truth and picture agree,
-    the bleed is scored, and `clearfield sim composite` writes it."""
+    """A real clip (instruments, haze, a moving view, 256x256): truth and picture agree,
+    the bleed is scored, and `clearfield sim composite` writes it; a clip of sampled stills
+    gets no composite that is scored, and says why."""
     from app.cli import main
-    from app.lab.composite_bench import composite_clip, score_composite
+    from app.lab.composite_bench import (
+        MIN_COMPOSITE_FRAMES,
+        composite_clip,
+        score_composite,
+        unscored,
+    )
     from app.lab.real_bench import SHARED_REAL
 
-    path = SHARED_REAL / REAL_CLIP
-    if not path.is_file():
-        missing(f"real clip not found: {path}")
-    composite, fps = composite_clip(path, frames=30)
-    assert composite.frames.shape == (30, 256, 256, 3) and fps > 0
+    path, stills = SHARED_REAL / REAL_CLIP, SHARED_REAL / STILLS_CLIP
+    for clip in (path, stills):
+        if not clip.is_file():
+            missing(f"real clip not found: {clip}")
+    composite, fps = composite_clip(path, frames=20)
+    assert composite.frames.shape == (20, 256, 256, 3) and fps > 0
+    assert composite.cut_at is None and unscored(composite) is None
     assert not composite.masks[:composite.start_frame].any()
     assert composite.masks[-1].mean() > 0.02
     assert not (composite.masks & composite.hidden).any()
     scored = score_composite(composite)
     assert 0.0 <= scored["composite_iou"] <= 1.0 and 0.0 <= scored["composite_outside"] <= 1.0
-    assert scored["composite_frames"] == 30 and len(scored["per_frame"]["iou"]) == 30
+    assert scored["composite_frames"] == 20 and len(scored["per_frame"]["iou"]) == 20
+    sampled, _ = composite_clip(stills, frames=30)
+    assert sampled.cut_at is not None and len(sampled.frames) < MIN_COMPOSITE_FRAMES
+    assert "not video" in unscored(sampled)
     out = tmp_path / "composite"
     assert main(["sim", "composite", str(path), "--out", str(out), "--frames", "12"]) == 0
     with np.load(out / "truth.npz") as truth:
