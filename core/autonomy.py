@@ -993,7 +993,7 @@ class AutonomyLoop:
         # not plan over, and a descent learnt on the largest alone then never grows (a
         # bottom-left trial sucked nothing in its last 20 s that way, 2.2 mm above 1.3 mm
         # of blood).
-        self._descend(covered, hidden, flowing=bool(result.ready))
+        self._descend(covered, hidden)
         region = residual_blood(result.age, small, clean, hidden, covered=covered)
         if region is None:
             return
@@ -1028,19 +1028,16 @@ class AutonomyLoop:
                       thickness=2 * self._reach_px())
         return swept > 0
 
-    def _descend(self, covered_small: np.ndarray, hidden_small: np.ndarray,
-                 flowing: bool = True) -> None:
-        """Blood still lies where the tool already passed: go lower there next time, and
-        over all the blood still lying there once nothing flows.
+    def _descend(self, covered_small: np.ndarray, hidden_small: np.ndarray) -> None:
+        """Blood still lies where the tool already passed: go lower over all the blood
+        still lying there next time.
 
-        While blood flows, what lies where the tool passed may have come since; once the
-        detector has no flowing region to plan on (`flowing` False: its trajectory not
-        ready), blood left under a pass is shallower than the tip's height above the
-        tissue as the reference depth has it. Both the layer's depth and the stereo's
-        error vary slowly over the floor, so then the goals over every pixel still covered
-        go descent_step_mm lower, not only over the pixels passed (residual paths spread
-        over a film, core.residual.farthest_unvisited, and seldom pass one pixel twice);
-        at most max_descent_mm. Only the passed pixels seen now are judged; those the instrument
+        Blood left under the tool's pass is shallower than the tip's height above the
+        tissue as the reference depth has it; both the layer's depth and the stereo's error
+        vary slowly over the floor, so the goals over every pixel still covered go
+        descent_step_mm lower, not only over the pixels passed (residual paths spread over
+        a film, core.residual.farthest_unvisited, and seldom pass one pixel twice), at most
+        max_descent_mm. Only the passed pixels seen now are judged; those the instrument
         hides (it rests at its path's end, its shaft often over the path) wait for a view
         of their own."""
         if self._passed is None or self.reference is None:
@@ -1055,9 +1052,10 @@ class AutonomyLoop:
         judged = self._passed & ~hidden
         still = covered & judged
         c = self.config
-        lower = covered & ~hidden if still.any() and not flowing else still
-        self._descent_mm[lower] = np.minimum(self._descent_mm[lower] + c.descent_step_mm,
-                                             c.max_descent_mm)
+        if still.any():
+            lower = covered & ~hidden
+            self._descent_mm[lower] = np.minimum(self._descent_mm[lower] + c.descent_step_mm,
+                                                 c.max_descent_mm)
         self._passed = self._passed & ~judged
         if not self._passed.any():
             self._passed = None

@@ -393,44 +393,37 @@ def test_bad_loop_configs():
 
 
 def test_the_descent_is_learnt_where_passed_blood_is_seen_and_waits_where_the_tool_hides_it():
-    """Closed loop: blood still seen where the tool passed lowers the goals there by a step
-    while blood flows (what lies there may have come since), and over all the blood seen
-    still lying there once nothing flows (a film under the tip's height); passed pixels the
+    """Closed loop: blood still seen where the tool passed lowers the goals by a step over
+    all the blood seen still lying there (a film under the tip's height); passed pixels the
     resting tool hides keep waiting for a view (its shaft often lies over its own path),
     then are judged like the rest; a pass that left no blood lowers nothing."""
     loop, clock, arm = make_loop(mode="closed-loop", hook=wait)
     run(loop, clock, lambda lp: lp.reference is not None)
     h, w = loop.camera.shape
-    c = LoopConfig()
-    columns = np.arange(w)
     passed = np.zeros((h, w), bool)
     passed[:, : w // 2] = True
+    loop._passed = passed.copy()
     covered = np.ones((h, w), bool)  # blood seen everywhere...
     covered[: h // 4] = False  # ...but the top rows, cleared
     hidden = np.zeros((h, w), bool)
     hidden[:, : w // 4] = True  # ...and the tool hides the first quarter
-    loop._passed = passed.copy()
-    loop._descend(covered, hidden, flowing=True)  # the bleed goes on: the passed pixels only
-    assert np.all(loop._descent_mm[covered & passed & ~hidden] == c.descent_step_mm)
-    assert not loop._descent_mm[~(covered & passed & ~hidden)].any()
-    loop._descent_mm[:] = 0.0
-    loop._passed = passed.copy()
-    loop._descend(covered, hidden, flowing=False)  # nothing flows: all the blood seen
+    loop._descend(covered, hidden)
+    c = LoopConfig()
     seen = covered & ~hidden
     assert np.all(loop._descent_mm[seen] == c.descent_step_mm)
     assert not loop._descent_mm[~seen].any()  # neither hidden nor cleared pixels go lower
     assert loop._passed is not None and loop._passed[:, : w // 4].all()
-    loop._descend(covered, np.zeros((h, w), bool), flowing=False)  # the tool moved away
-    assert np.all(loop._descent_mm[covered & (columns < w // 4)] == c.descent_step_mm)
+    loop._descend(covered, np.zeros((h, w), bool))  # the tool has moved away
+    assert np.all(loop._descent_mm[covered & (np.arange(w) < w // 4)] == c.descent_step_mm)
     assert np.all(loop._descent_mm[seen] == 2 * c.descent_step_mm)
     assert loop._passed is None
     before = loop._descent_mm.copy()
     loop._passed = ~covered  # the next pass swept only where no blood is left
-    loop._descend(covered, np.zeros((h, w), bool), flowing=False)
+    loop._descend(covered, np.zeros((h, w), bool))
     np.testing.assert_array_equal(loop._descent_mm, before)
     for _ in range(20):  # never deeper than max_descent_mm below the first goal
         loop._passed = covered.copy()
-        loop._descend(covered, np.zeros((h, w), bool), flowing=False)
+        loop._descend(covered, np.zeros((h, w), bool))
     assert loop._descent_mm.max() == c.max_descent_mm
 
 
