@@ -47,7 +47,7 @@ from core.ports import (
     smooth_depth,
 )
 from core.registration import OnlineRegistration, RegistrationParams, correction
-from core.residual import covered_blood, farthest_unvisited, residual_blood
+from core.residual import covered_blood, residual_blood
 from core.tooltrack import ToolObservation, ToolTrackParams, locate_tool
 
 __all__ = ["MODES", "REGISTRATIONS", "RESUMABLE", "AutonomyLoop", "Decision", "ExecutionHook",
@@ -187,9 +187,8 @@ class LoopConfig:
     mode: Mode = "paper"  # "paper": one trajectory, then rest; "closed-loop": keep going
     probe_depth_mm: float | None = None  # None: the paper's 5 mm (paper), no probing (closed)
     # Closed loop (beyond the paper): goals this far above the tissue seen before the bleed,
-    # and lowered by descent_step_mm (up to max_descent_mm) over the blood still lying
-    # there whenever it is still seen where the tool has already passed: stereo depth errs
-    # by a millimetre or two, and on a flat floor the blood ends as a film under 1 mm.
+    # and lowered by descent_step_mm (up to max_descent_mm) wherever blood is still seen
+    # where the tool has already passed: stereo depth errs by a millimetre or two.
     clearance_mm: float = 1.0
     descent_step_mm: float = 0.25
     max_descent_mm: float = 1.5
@@ -412,7 +411,6 @@ class AutonomyLoop:
         self._last_skip: str | None = None
         self._descent_mm: np.ndarray | None = None  # closed loop, per input pixel
         self._passed: np.ndarray | None = None  # pixels executed paths swept, not yet judged
-        self._visited: np.ndarray | None = None  # every pixel executed paths swept
         self._check_from_s: float | None = None  # the first trajectory waited from here
 
     # -- reading the world ----------------------------------------------------------------
@@ -711,7 +709,6 @@ class AutonomyLoop:
         last = proposal.waypoints_base_m[-1]
         swept = self._swept(proposal.trajectory_px)
         self._passed = swept if self._passed is None else self._passed | swept
-        self._visited = swept if self._visited is None else self._visited | swept
         self._end_execution(now)
         self._emit(LoopEventKind.EXECUTED, now, path_length_mm=self.metrics.path_length_mm)
         # The end point is the oldest blood, near the source: the tool rests there, just
@@ -880,7 +877,7 @@ class AutonomyLoop:
             # learnt there (blood still seen where it passed) is learnt again. And the view
             # before the bleed hid the tool where the old transform put it: taken again with
             # the tool hidden where it was.
-            self._descent_mm, self._passed, self._visited = None, None, None
+            self._descent_mm, self._passed = None, None
             if self._reference_frame is not None and self._reference_tip_base is not None:
                 hidden = _present(self.tool_ignore_mask(self._reference_tip_base),
                                   "no tool mask on a registered loop")
@@ -1000,46 +997,24 @@ class AutonomyLoop:
         points = pick_points(result.age, region, self.pipeline_config.age)
         if points is None:
             return
-        if self._visited is not None:
-            # Each residual path starts at the blood farthest from where the tool has
-            # passed, and runs to the source: the paths spread over a pool that covers the
-            # floor instead of following one line (core.residual.farthest_unvisited).
-            scale = w / self.camera.shape[1]
-            visited = cv2.resize(self._visited.astype(np.uint8), (w, h),
-                                 interpolation=cv2.INTER_AREA) > 0
-            start = farthest_unvisited(region, visited, self._reach_px() * scale)
-            if start is not None:
-                points = (start, points[1])
         path = plan_path(region, *points, self.pipeline_config.planner)
         if len(path) < 2:
             return
         self._propose(self.pipeline.to_input_pixels(path), frame, ignore, now)
 
-    def _reach_px(self) -> int:
-        """The suction tip's reach beside its path in input pixels (its radius, ~4 mm, at
-        the 100 mm the scope looks from)."""
-        return max(2, int(round(self.camera.K[0, 0] * 4.0 / 100.0)))
-
     def _swept(self, trajectory_px: np.ndarray) -> np.ndarray:
-        """The input pixels within the suction tip's reach of a path."""
+        """The input pixels within the suction tip's reach of a path (its radius, ~4 mm)."""
         swept = np.zeros(self.camera.shape, np.uint8)
         points = np.round(np.asarray(trajectory_px)[:, ::-1]).astype(np.int32)  # (x, y)
-        cv2.polylines(swept, [points.reshape(-1, 1, 2)], False, 1,
-                      thickness=2 * self._reach_px())
+        radius_px = max(2, int(round(self.camera.K[0, 0] * 4.0 / 100.0)))
+        cv2.polylines(swept, [points.reshape(-1, 1, 2)], False, 1, thickness=2 * radius_px)
         return swept > 0
 
     def _descend(self, covered_small: np.ndarray, hidden_small: np.ndarray) -> None:
-        """Blood still lies where the tool already passed: go lower over all the blood
-        still lying there next time.
+        """Blood still lies where the tool already passed: go lower there next time.
 
-        Blood left under the tool's pass is shallower than the tip's height above the
-        tissue as the reference depth has it; both the layer's depth and the stereo's error
-        vary slowly over the floor, so the goals over every pixel still covered go
-        descent_step_mm lower, not only over the pixels passed (residual paths spread over
-        a film, core.residual.farthest_unvisited, and seldom pass one pixel twice), at most
-        max_descent_mm. Only the passed pixels seen now are judged; those the instrument
-        hides (it rests at its path's end, its shaft often over the path) wait for a view
-        of their own."""
+        Only the passed pixels seen now are judged; those the instrument hides (it rests at
+        its path's end, its shaft often over the path) wait for a view of their own."""
         if self._passed is None or self.reference is None:
             return
         if self._descent_mm is None:
@@ -1052,10 +1027,8 @@ class AutonomyLoop:
         judged = self._passed & ~hidden
         still = covered & judged
         c = self.config
-        if still.any():
-            lower = covered & ~hidden
-            self._descent_mm[lower] = np.minimum(self._descent_mm[lower] + c.descent_step_mm,
-                                                 c.max_descent_mm)
+        self._descent_mm[still] = np.minimum(self._descent_mm[still] + c.descent_step_mm,
+                                             c.max_descent_mm)
         self._passed = self._passed & ~judged
         if not self._passed.any():
             self._passed = None

@@ -17,7 +17,7 @@ import numpy as np
 
 from core.region import largest_component
 
-__all__ = ["ResidualParams", "covered_blood", "farthest_unvisited", "residual_blood"]
+__all__ = ["ResidualParams", "covered_blood", "residual_blood"]
 
 
 @dataclass(frozen=True)
@@ -73,37 +73,3 @@ def residual_blood(age: np.ndarray, frame_bgr: np.ndarray, clean_bgr: np.ndarray
         covered = covered_blood(age, frame_bgr, clean_bgr, hidden, params)
     region = largest_component(covered)
     return region if region.sum() >= params.min_pixels else None
-
-
-def farthest_unvisited(region: np.ndarray, visited: np.ndarray | None,
-                       reach_px: float) -> tuple[int, int] | None:
-    """Where a residual path should start so that it sweeps blood no path has yet: the
-    region's pixel farthest from every pixel the tool has passed within reach of, or None
-    when the whole region lies within `reach_px` of them (nothing is left unvisited).
-
-    The age map's start point (the stream's newest pixel) stops moving once nothing flows,
-    so every residual path would otherwise run the same line from it to the source, and
-    blood spread as a film over a flat floor beside that line would never be reached.
-
-    Args:
-        region: bool (h, w) the residual region (residual_blood).
-        visited: bool (h, w) the pixels executed paths swept (the tool's reach around
-            them), or None before any.
-        reach_px: how far beside its path the tool reaches, pixels.
-
-    Returns:
-        (row, col), the first in raster order among those equally far.
-    """
-    if visited is None or not region.any():
-        return None
-    if visited.shape != region.shape:
-        raise ValueError(f"visited {visited.shape} and region {region.shape} differ in shape")
-    if not visited.any():
-        return None
-    far = cv2.distanceTransform((~visited).astype(np.uint8), cv2.DIST_L2, 5)
-    far[~region.astype(bool)] = 0.0
-    index = int(np.argmax(far))
-    if far.flat[index] <= reach_px:
-        return None
-    row, col = divmod(index, int(region.shape[1]))
-    return row, col

@@ -48,23 +48,3 @@ def test_covered_blood_keeps_every_piece_and_the_region_is_its_largest():
     assert covered.sum() == 10 * 15 + 4 * 4
     region = residual_blood(age, now, clean, covered=covered)
     assert region.sum() == 10 * 15 and not region[20:24, 4:8].any()
-
-
-def test_the_next_residual_path_starts_where_no_path_has_been():
-    """A film over a floor: the first path ran along the top rows; the next starts at the
-    film's pixel farthest from them, and none is offered once all lies within reach."""
-    from core.residual import farthest_unvisited
-
-    region = np.zeros((40, 60), bool)
-    region[5:35, 5:55] = True
-    assert farthest_unvisited(region, None, 4.0) is None  # no path yet: the age map decides
-    visited = np.zeros_like(region)
-    visited[0:12, :] = True  # a path along row 6, its reach 6 px each side
-    start = farthest_unvisited(region, visited, 4.0)
-    assert start is not None and start[0] == 34  # the bottom edge, the farthest row
-    assert region[start]
-    visited[:] = False
-    visited[:, 0:60:6] = True  # paths everywhere, 6 px apart: all within 3 px of one
-    assert farthest_unvisited(region, visited, 4.0) is None
-    with pytest.raises(ValueError, match="differ in shape"):
-        farthest_unvisited(region, visited[:10], 4.0)

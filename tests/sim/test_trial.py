@@ -184,31 +184,3 @@ def test_a_scope_move_told_as_it_happens_moves_the_registration_with_it(make_tri
             assert trial.loop.reference is not None  # carried to the new view
     assert errors[True][0] < 0.01 and errors[True][1] < 0.01, errors
     assert abs(errors[False][0] - float(np.linalg.norm([4, -3, 3]))) < 0.01, errors
-
-
-@pytest.mark.slow
-def test_the_closed_loop_spreads_its_residual_paths_over_a_film_on_the_phantom(make_trial):
-    """On the paper's flat phantom the water ends as a film over the floor: after the
-    first paths the closed loop's residual paths start where no path has been
-    (core.residual.farthest_unvisited), so that together they sweep most of the film
-    rather than one line from the stream's front to the source, again and again."""
-    starts: list[np.ndarray] = []
-
-    def approve(proposal):
-        starts.append(np.asarray(proposal.trajectory_px[0], float))
-        return Decision.APPROVE
-
-    config = dataclasses.replace(BENCH_CONFIG, scene="paper-phantom", injection="bottom-left",
-                                 max_duration_s=45.0,
-                                 loop=LoopConfig(mode="closed-loop", registration="fixed"))
-    trial = make_trial(config, approve)
-    trial.run()
-    reach_px = trial.loop._reach_px()
-    residual = starts[1:]  # the first path is the flowing stream's own
-    assert len(residual) >= 3, len(starts)
-    # No two residual paths start within the tool's reach of each other while blood lies
-    # unswept: each new one begins beyond where the others swept.
-    apart = [min(np.linalg.norm(s - t) for t in residual[:k]) for k, s in
-             enumerate(residual) if k > 0]
-    assert sum(d > reach_px for d in apart) >= len(apart) - 1, (apart, reach_px)
-    assert trial.metrics.liquid_suctioned_pct > 90.0, trial.metrics.as_dict()
