@@ -152,7 +152,12 @@ class Setup:
         self.sim = SimRos(roscore, tmp_path, "--bleed-after", "15", *sim_args)
         self.serve = self.dashboard = None
         try:
-            wait_until(lambda: self.truths, 30, "the simulator")
+            try:
+                wait_until(lambda: self.truths, 30, "the simulator")
+            except BaseException:
+                # CI once saw the node go quiet here: its own log says why.
+                print(f"sim ros log ({self.sim.log}):\n{self.sim.log.read_text()[-3000:]}")
+                raise
             check = subprocess.run([sys.executable, "-m", "app.cli", "robot", "check",
                                     "--master-uri", roscore], capture_output=True, text=True,
                                    timeout=60, env={**os.environ, "ROS_MASTER_URI": roscore})
